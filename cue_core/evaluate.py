@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,6 +56,9 @@ __all__ = [
 ]
 
 IGNORE = 255
+#: Inlier distance tau1 (m) of feature matching per domain: 3DMatch's 0.1 m indoors; outdoors
+#: 1.5 x the 0.3 m LiDAR voxel (as the registration benchmark).
+FEATURE_TAU1 = {"indoor": 0.1, "outdoor": 0.45}
 
 
 @dataclass
@@ -103,12 +107,18 @@ def evaluate_segmentation(
     names = pipeline.class_names
     c = len(names)
     paper = PaperECE()
+    # the same scores monotonically reshaped (paper ECE is not invariant to that) and 1 - max-prob
+    reshaped = {"paper_ece_squared": PaperECE(), "paper_ece_sqrt": PaperECE(),
+                "paper_ece_one_minus_maxprob": PaperECE()}
     us, cs, ns, oks, sid, cms, missed = [], [], [], [], [], [], []
+    seconds = []
     for k, scan in enumerate(scans):
         inten = getattr(scan, "intensity", None)
         if pipeline.checkpoint.model.in_channels < 2:
             inten = None
+        t0 = time.perf_counter()
         res = pipeline.run(np.asarray(scan.xyz), inten, keep_probs=True)
+        seconds.append(time.perf_counter() - t0)
         label = np.asarray(scan.label).astype(np.int64)
         pred = res.label.astype(np.int64)
         cm = ConfusionMatrix(c)
@@ -117,6 +127,12 @@ def evaluate_segmentation(
         missed.append(cm.missed)
         valid = res.valid
         paper.update(res.uncertainty[valid], pred[valid], label[valid])
+        u = np.maximum(res.uncertainty[valid].astype(np.float64), 0.0)
+        reshaped["paper_ece_squared"].update(u ** 2, pred[valid], label[valid])
+        reshaped["paper_ece_sqrt"].update(np.sqrt(u), pred[valid], label[valid])
+        if res.probs is not None:
+            reshaped["paper_ece_one_minus_maxprob"].update(
+                1.0 - res.probs[valid].max(axis=1), pred[valid], label[valid])
         keep = valid & (label != IGNORE)
         us.append(res.uncertainty[keep])
         cs.append(res.confidence[keep])
@@ -132,6 +148,9 @@ def evaluate_segmentation(
         np.concatenate(ns).astype(np.float64), np.concatenate(oks), np.concatenate(sid),
         np.stack(cms), np.stack(missed), paper)
     _segmentation_metrics(ev, names, n_boot, seed)
+    for key, acc in reshaped.items():
+        ev.metrics[key] = acc.compute().ece if acc.bins else float("nan")
+    ev.metrics["seconds_per_cloud"] = float(np.median(seconds))
     return ev
 
 
@@ -357,9 +376,12 @@ def _figures_features(ev: FeatureEvaluation, out: Path, title: str) -> list[str]
 def evaluate_checkpoint(
     checkpoint: str | Path, data: str | Path, out: str | Path, *, split: str = "test",
     method: str | None = None, max_scans: int = 0, n_boot: int = 200, seed: int = 0,
-    device: str = "cpu", figures: bool = True,
+    device: str = "cpu", figures: bool = True, tau1: float | None = None,
 ) -> dict[str, Any]:
     """Evaluate ``checkpoint`` on ``split`` of dataset ``data``; writes results.json + PNGs.
+
+    Feature models use ``tau1`` (m) as the inlier distance; None = the domain's
+    (:data:`FEATURE_TAU1`: 0.1 m indoors as 3DMatch, 0.45 m outdoors, 1.5 x the 0.3 m voxel).
 
     Returns:
         The results document (also written to ``out/results.json``).
@@ -393,7 +415,10 @@ def evaluate_checkpoint(
     else:
         if ds.config.kind != "pairs":
             raise DataError(f"{data} holds {ds.config.kind}; a feature model needs pairs")
-        fev = evaluate_features(ck, items, name, n_boot=n_boot, seed=seed, device=device)
+        t1 = tau1 if tau1 is not None else FEATURE_TAU1.get(ck.domain, 0.1)
+        doc["tau1"] = t1
+        fev = evaluate_features(ck, items, name, n_boot=n_boot, seed=seed, device=device,
+                                tau1=t1)
         doc.update(metrics=fev.metrics, ci=fev.ci)
         if figures:
             doc["figures"] = _figures_features(fev, out, title)
@@ -427,6 +452,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--tau1", type=float, default=None,
+                   help="feature models: inlier distance in m (default: 0.1 indoor, 0.45 outdoor)")
     return p
 
 
@@ -439,7 +466,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         doc = evaluate_checkpoint(args.checkpoint, args.data, args.out, split=args.split,
                                   method=args.method, max_scans=args.max_scans,
                                   n_boot=args.n_boot, seed=args.seed, device=args.device,
-                                  figures=not args.no_figures)
+                                  figures=not args.no_figures, tau1=args.tau1)
     except CueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -113,7 +113,8 @@ METHODS: dict[str, MethodSpec] = {
                    description="CUE+ of the paper: covariance Lambda + P P^T, exact moments"),
         MethodSpec("aux_error", ("segmentation",), "none",
                    description="NOT CUE: auxiliary head on the frozen backbone predicting errors"),
-        MethodSpec("rg", ("features",), "none", description="uniform random (sanity baseline)"),
+        MethodSpec("rg", ("segmentation", "features"), "none",
+                   description="uniform random (sanity baseline; any checkpoint)"),
     )
 }
 SEGMENTATION_METHODS = tuple(n for n, s in METHODS.items() if "segmentation" in s.tasks)
@@ -330,6 +331,8 @@ def predict(
             uncertainty = torch.sigmoid(state.aux_head(out.mu.float()))[:, 0]
         elif name == "au":
             uncertainty = au_mcd_reduce(out.logit_sigma, label)
+        elif name == "rg":
+            uncertainty = torch.rand(label.shape[0], generator=gen, device=label.device)
         else:
             uncertainty = raw_uncertainty(name, out, temperature)
     native = probs.max(1).values

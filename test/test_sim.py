@@ -89,7 +89,12 @@ def test_scan_sizes_and_fields(indoor_scans: list[Scan], outdoor_scans: list[Sca
         assert np.all((s.intensity >= 0) & (s.intensity <= 1))
         assert np.isfinite(s.xyz).all()
     for s in indoor_scans:
-        assert s.intensity is None and s.ring is None and s.label.dtype == np.uint16
+        assert s.ring is None and s.label.dtype == np.uint16
+        # IR amplitude: in [0, 1], 0 where there is no return, varying across surfaces
+        assert s.intensity.dtype == np.float32 and s.intensity.shape == (len(s.xyz),)
+        assert np.all((s.intensity >= 0) & (s.intensity <= 1))
+        assert np.all(s.intensity[~np.isfinite(s.xyz).all(1)] == 0)
+        assert s.intensity[np.isfinite(s.xyz).all(1)].std() > 0.02
         assert s.pose.shape == (4, 4) and np.allclose(s.pose[3], [0, 0, 0, 1])
 
 

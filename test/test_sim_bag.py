@@ -79,7 +79,8 @@ def test_depth_bag_is_organized_with_nans(tmp_path, depth_scans) -> None:
     for scan, cloud, tf in zip(depth_scans, clouds, tfs):
         assert (cloud.height, cloud.width) == (30, 40) and not cloud.is_dense
         assert cloud.header.frame_id == "camera_depth_optical_frame"
-        assert [f.name for f in cloud.fields] == ["x", "y", "z", "gt_label", "gt_instance"]
+        assert [f.name for f in cloud.fields] == ["x", "y", "z", "intensity", "gt_label",
+                                                  "gt_instance"]
         grid = read_points(cloud, reshape_organized_cloud=True)
         assert grid.shape == (30, 40)
         img = scan.xyz.reshape(30, 40, 3)
@@ -87,6 +88,7 @@ def test_depth_bag_is_organized_with_nans(tmp_path, depth_scans) -> None:
         assert np.array_equal(np.isnan(grid["z"]), np.isnan(img[..., 2]))
         assert np.isnan(grid["z"]).any()
         assert np.array_equal(grid["gt_label"].ravel(), scan.label)
+        assert np.array_equal(grid["intensity"].ravel(), scan.intensity)
         tr = tf.transforms[0]
         assert tr.child_frame_id == cloud.header.frame_id and tr.header.frame_id == "world"
         assert np.allclose([tr.transform.translation.x, tr.transform.translation.y,

@@ -1,4 +1,5 @@
-# indoor segmentation, method temp_scaling: simulated depth-camera rooms (ScanNet-20 label set).
+# indoor segmentation, method temp_scaling: simulated depth-camera rooms (ScanNet-20 label set);
+# input x, y, z + the camera's IR amplitude (in_channels 2).
 # Small sizes: a run takes a few minutes on a 2-core CPU. Only the method block (and the heads it
 # needs) differs between the indoor segmentation configs.
 # python -m cue_core.train --config config/train/indoor_segmentation_temp_scaling.yaml \
@@ -18,7 +19,7 @@ data:
 model:
   task: segmentation
   backbone: small
-  in_channels: 1
+  in_channels: 2
   num_classes: 20
   embed_dim: 96
   heads: none

@@ -3,7 +3,8 @@
 Topics:
 
 - ``/points`` (``sensor_msgs/msg/PointCloud2``): LiDAR scans as x, y, z, intensity (float32),
-  ring, gt_label, gt_instance (uint16), unorganized; depth scans as x, y, z, gt_label,
+  ring, gt_label, gt_instance (uint16), unorganized; depth scans as x, y, z, intensity
+  (IR amplitude, 0 where no return), gt_label,
   gt_instance, organized height x width with NaN where there is no return (``is_dense`` false).
 - ``/gt/odom`` (``nav_msgs/msg/Odometry``): the ground-truth sensor pose in ``world``,
   ``child_frame_id`` = the cloud's frame, twist from finite differences in the child frame.

@@ -82,6 +82,10 @@ class DepthCameraConfig:
     height_range: tuple[float, float] = (1.1, 1.7)  # camera height above the floor, m
     pitch_range_deg: tuple[float, float] = (-40.0, -5.0)  # look-down angle range
     frame_id: str = "camera_depth_optical_frame"
+    # IR amplitude per pixel (ToF / structured-light cameras give one): the surface's
+    # reflectivity x incidence falloff x range falloff + noise; False = no intensity channel.
+    intensity: bool = True
+    intensity_noise: float = 0.03
 
     def validate(self) -> None:
         check_range("camera.width", self.width, 4, 4096)
@@ -92,7 +96,7 @@ class DepthCameraConfig:
             raise ConfigError("camera.max_depth must be > camera.min_depth")
         for name in ("dropout", "grazing_dropout", "edge_dropout", "flying_pixels"):
             check_range(f"camera.{name}", getattr(self, name), 0.0, 1.0)
-        for name in ("noise_a", "noise_b", "noise_scale"):
+        for name in ("noise_a", "noise_b", "noise_scale", "intensity_noise"):
             check_range(f"camera.{name}", getattr(self, name), 0.0)
 
     def intrinsics(self) -> tuple[float, float, float, float]:
@@ -194,7 +198,7 @@ def shifted_camera() -> DepthCameraConfig:
     """The test-time "different sensor": wider FOV, other resolution, twice the noise."""
     return DepthCameraConfig(width=212, height=120, hfov_deg=86.0, noise_scale=3.0,
                              dropout=0.06, edge_dropout=0.5, flying_pixels=0.5,
-                             height_range=(0.9, 1.9))
+                             height_range=(0.9, 1.9), intensity_noise=0.06)
 
 
 @dataclass

@@ -32,7 +32,8 @@ class Scan:
 
     Attributes:
         xyz: (N, 3) float32; organized depth scans have N = height * width, NaN = no return.
-        intensity: (N,) float32 in [0, 1] (LiDAR) or None.
+        intensity: (N,) float32 in [0, 1] (LiDAR; depth camera IR amplitude, 0 where no
+            return) or None.
         ring: (N,) uint16 beam index (LiDAR) or None.
         label: (N,) uint16 class id, 255 = ignore (and every NaN point).
         instance: (N,) uint16 instance id, 0 = none.
@@ -214,7 +215,13 @@ def scan_depth(scene: Scene, pose: np.ndarray, cfg: DepthCameraConfig, rng: np.r
     rng_ = np.where(valid, hit["t"], np.nan).astype(np.float32)
     inc = np.where(valid, np.arccos(hit["cos"]), np.nan).astype(np.float32)
     foot = np.where(valid, z ** 2 / (fx * fy) / np.maximum(hit["cos"], 0.1), 0.0)
-    scan = Scan(xyz=xyz, intensity=None, ring=None, label=label, instance=instance,
+    inten = None
+    if cfg.intensity:
+        refl = scene.reflectivity[instance].astype(np.float64)
+        amp = refl * (0.3 + 0.7 * hit["cos"]) / (1.0 + (np.where(valid, z, 0) / 3.0) ** 2)
+        amp = np.clip(amp + cfg.intensity_noise * rng.normal(size=H * W), 0.0, 1.0)
+        inten = np.where(valid, amp, 0.0).astype(np.float32)
+    scan = Scan(xyz=xyz, intensity=inten, ring=None, label=label, instance=instance,
                 pose=np.asarray(pose, np.float64), stamp=stamp,
                 factors={"range": rng_, "incidence": inc}, domain="indoor",
                 height=H, width=W, frame_id=cfg.frame_id)

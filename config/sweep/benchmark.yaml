@@ -1,0 +1,180 @@
+# The benchmark of docs/results.md: every method of Step 4a on simulated indoor (depth camera)
+# and outdoor (LiDAR) segmentation, and the CUE family on geometric features.
+#   python -m cue_core.sweep run --config config/sweep/benchmark.yaml       # resumable
+#   python -m cue_core.sweep table --config config/sweep/benchmark.yaml     # OUT/summary.md
+# Sized for a 2-core CPU (two single-thread jobs at once): outdoor 400 steps (~7 min),
+# indoor 1500 steps (~8 min), head stages 200 steps. "_2stage" rows train only the variance
+# heads (or the aux_error probe) on the frozen se network of the same seed, so they share its
+# labels and mIoU; "_joint" rows train backbone and heads together (L = CE + lambda L_M).
+out: runs/sweep
+threads: 1
+jobs: 2
+n_boot: 100
+order: seed
+datasets:
+  outdoor: {domain: outdoor, kind: scans, seed: 0, n_train: 160, n_val: 60, n_test: 60,
+            n_shifted: 60, scans_per_scene: 3}
+  indoor: {domain: indoor, kind: scans, seed: 0, n_train: 240, n_val: 60, n_test: 60,
+           n_shifted: 60, scans_per_scene: 3}
+  # feature pairs: the feature configs' sensors, more test pairs
+  indoor_pairs: {domain: indoor, kind: pairs, seed: 0, n_train: 24, n_val: 6, n_test: 12,
+                 n_shifted: 12, scans_per_scene: 4, camera: {width: 96, height: 72},
+                 pairs: {fragment_views: 3, fragments_per_scene: 5},
+                 shifted_camera: {width: 106, height: 60, hfov_deg: 86.0, noise_scale: 3.0,
+                                  dropout: 0.06, edge_dropout: 0.5, flying_pixels: 0.5,
+                                  height_range: [0.9, 1.9]}}
+  outdoor_pairs: {domain: outdoor, kind: pairs, seed: 0, n_train: 24, n_val: 6, n_test: 12,
+                  n_shifted: 12, scans_per_scene: 4}
+runs:
+  # ---- outdoor LiDAR segmentation ----
+  - name: outdoor_seg_se
+    config: config/train/outdoor_segmentation_se.yaml
+    dataset: outdoor
+    seeds: [0, 1, 2]
+    set: {optim.steps: 400, val_every: 100000}
+    evaluate: [se, temp_scaling, rg]
+  - name: outdoor_seg_cue_plus_2stage
+    config: config/train/outdoor_segmentation_cue_plus.yaml
+    dataset: outdoor
+    seeds: [0, 1, 2]
+    init_from: outdoor_seg_se
+    set: {method.two_stage: true, optim.steps: 0, optim.head_steps: 200, val_every: 100000}
+  - name: outdoor_seg_cue_plus_summed_2stage
+    config: config/train/outdoor_segmentation_cue_plus_summed.yaml
+    dataset: outdoor
+    seeds: [0, 1, 2]
+    init_from: outdoor_seg_se
+    set: {method.two_stage: true, optim.steps: 0, optim.head_steps: 200, val_every: 100000}
+  - name: outdoor_seg_cue_2stage
+    config: config/train/outdoor_segmentation_cue.yaml
+    dataset: outdoor
+    seeds: [0, 1, 2]
+    init_from: outdoor_seg_se
+    set: {method.two_stage: true, optim.steps: 0, optim.head_steps: 200, val_every: 100000}
+  - name: outdoor_seg_mcd
+    config: config/train/outdoor_segmentation_mcd.yaml
+    dataset: outdoor
+    seeds: [0, 1, 2]
+    set: {optim.steps: 400, val_every: 100000, method.mc_passes: 16}
+  - name: outdoor_seg_cue_plus_joint
+    config: config/train/outdoor_segmentation_cue_plus.yaml
+    dataset: outdoor
+    seeds: [0]
+    set: {optim.steps: 400, val_every: 100000}
+  - name: outdoor_seg_aux_error
+    config: config/train/outdoor_segmentation_aux_error.yaml
+    dataset: outdoor
+    seeds: [0]
+    init_from: outdoor_seg_se
+    set: {optim.steps: 0, optim.head_steps: 200, val_every: 100000}
+  - name: outdoor_seg_cue_joint
+    config: config/train/outdoor_segmentation_cue.yaml
+    dataset: outdoor
+    seeds: [0]
+    set: {optim.steps: 400, val_every: 100000}
+  - name: outdoor_seg_au
+    config: config/train/outdoor_segmentation_au.yaml
+    dataset: outdoor
+    seeds: [0]
+    set: {optim.steps: 400, val_every: 100000}
+  - name: outdoor_seg_dul
+    config: config/train/outdoor_segmentation_dul.yaml
+    dataset: outdoor
+    seeds: [0]
+    set: {optim.steps: 400, val_every: 100000}
+  - name: outdoor_seg_rul
+    config: config/train/outdoor_segmentation_rul.yaml
+    dataset: outdoor
+    seeds: [0]
+    set: {optim.steps: 400, val_every: 100000}
+  # ---- indoor depth-camera segmentation ----
+  - name: indoor_seg_se
+    config: config/train/indoor_segmentation_se.yaml
+    dataset: indoor
+    seeds: [0, 1, 2]
+    set: {optim.steps: 1500, val_every: 100000}
+    evaluate: [se, temp_scaling, rg]
+  - name: indoor_seg_cue_plus_2stage
+    config: config/train/indoor_segmentation_cue_plus.yaml
+    dataset: indoor
+    seeds: [0, 1, 2]
+    init_from: indoor_seg_se
+    set: {method.two_stage: true, optim.steps: 0, optim.head_steps: 200, val_every: 100000}
+  - name: indoor_seg_cue_plus_summed_2stage
+    config: config/train/indoor_segmentation_cue_plus_summed.yaml
+    dataset: indoor
+    seeds: [0, 1, 2]
+    init_from: indoor_seg_se
+    set: {method.two_stage: true, optim.steps: 0, optim.head_steps: 200, val_every: 100000}
+  - name: indoor_seg_cue_2stage
+    config: config/train/indoor_segmentation_cue.yaml
+    dataset: indoor
+    seeds: [0, 1, 2]
+    init_from: indoor_seg_se
+    set: {method.two_stage: true, optim.steps: 0, optim.head_steps: 200, val_every: 100000}
+  - name: indoor_seg_mcd
+    config: config/train/indoor_segmentation_mcd.yaml
+    dataset: indoor
+    seeds: [0, 1, 2]
+    set: {optim.steps: 1500, val_every: 100000, method.mc_passes: 16}
+  - name: indoor_seg_cue_plus_joint
+    config: config/train/indoor_segmentation_cue_plus.yaml
+    dataset: indoor
+    seeds: [0]
+    set: {optim.steps: 1500, val_every: 100000}
+  - name: indoor_seg_aux_error
+    config: config/train/indoor_segmentation_aux_error.yaml
+    dataset: indoor
+    seeds: [0]
+    init_from: indoor_seg_se
+    set: {optim.steps: 0, optim.head_steps: 200, val_every: 100000}
+  - name: indoor_seg_au
+    config: config/train/indoor_segmentation_au.yaml
+    dataset: indoor
+    seeds: [0]
+    set: {optim.steps: 1500, val_every: 100000}
+  - name: indoor_seg_dul
+    config: config/train/indoor_segmentation_dul.yaml
+    dataset: indoor
+    seeds: [0]
+    set: {optim.steps: 1500, val_every: 100000}
+  - name: indoor_seg_rul
+    config: config/train/indoor_segmentation_rul.yaml
+    dataset: indoor
+    seeds: [0]
+    set: {optim.steps: 1500, val_every: 100000}
+  # ---- geometric features: mu (FCGF hardest-contrastive) once, variance heads per method ----
+  - name: indoor_feat_cue
+    config: config/train/indoor_features_cue.yaml
+    dataset: indoor_pairs
+    seeds: [0]
+    evaluate: [cue, rg]
+  - name: indoor_feat_cue_plus_2stage
+    config: config/train/indoor_features_cue_plus.yaml
+    dataset: indoor_pairs
+    seeds: [0]
+    init_from: indoor_feat_cue
+    set: {optim.steps: 0}
+  - name: indoor_feat_cue_plus_summed_2stage
+    config: config/train/indoor_features_cue_plus_summed.yaml
+    dataset: indoor_pairs
+    seeds: [0]
+    init_from: indoor_feat_cue
+    set: {optim.steps: 0}
+  - name: outdoor_feat_cue
+    config: config/train/outdoor_features_cue.yaml
+    dataset: outdoor_pairs
+    seeds: [0]
+    evaluate: [cue, rg]
+  - name: outdoor_feat_cue_plus_2stage
+    config: config/train/outdoor_features_cue_plus.yaml
+    dataset: outdoor_pairs
+    seeds: [0]
+    init_from: outdoor_feat_cue
+    set: {optim.steps: 0}
+  - name: outdoor_feat_cue_plus_summed_2stage
+    config: config/train/outdoor_features_cue_plus_summed.yaml
+    dataset: outdoor_pairs
+    seeds: [0]
+    init_from: outdoor_feat_cue
+    set: {optim.steps: 0}

@@ -1,0 +1,97 @@
+"""The benchmark sweep: plan, train + evaluate, resume, two-stage init, summary tables."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+
+from cue_core.config import save_yaml
+from cue_core.errors import ConfigError
+from cue_core.sweep import load_sweep, main, plan_jobs, run_sweep, summarize, training_config
+from train_helpers import tiny_config
+
+TINY_LIDAR = {"beams": 16, "azimuth_steps": 256}
+
+
+def _sweep_file(tmp: Path, **extra_runs: dict) -> Path:
+    save_yaml(tiny_config("se"), tmp / "se.yaml")
+    save_yaml(tiny_config("cue"), tmp / "cue.yaml")
+    doc = {
+        "out": str(tmp / "out"), "threads": 1, "jobs": 2, "n_boot": 0,
+        "datasets": {"tiny": {"domain": "outdoor", "n_train": 2, "n_val": 1, "n_test": 1,
+                              "n_shifted": 1, "scans_per_scene": 2, "lidar": TINY_LIDAR,
+                              "shifted_lidar": TINY_LIDAR}},
+        "runs": [
+            {"name": "se", "config": str(tmp / "se.yaml"), "dataset": "tiny", "seeds": [0, 1],
+             "evaluate": ["se", "rg"], "splits": ["test"]},
+            {"name": "cue_2stage", "config": str(tmp / "cue.yaml"), "dataset": "tiny",
+             "seeds": [0], "init_from": "se", "splits": ["test", "test_shifted"],
+             "set": {"method.two_stage": True, "optim.steps": 0, "optim.head_steps": 2}},
+        ],
+    }
+    path = tmp / "sweep.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+def test_sweep_runs_resumes_and_summarizes(tmp_path: Path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    cfg = load_sweep(_sweep_file(tmp_path))
+    jobs = plan_jobs(cfg)
+    assert [j.key for j in jobs] == ["se/s0", "cue_2stage/s0", "se/s1"]  # order: seed
+    merged = training_config(jobs[1])
+    assert merged["init_checkpoint"].endswith("se/s0/model.pt")
+    assert merged["optim"]["steps"] == 0 and merged["method"]["two_stage"] is True
+    assert merged["seed"] == 0 and merged["data"]["generate"] is False
+
+    assert run_sweep(cfg) == 0
+    out = Path(cfg.out)
+    for j in jobs:
+        assert j.result.is_file(), j.key
+    doc = json.loads((out / "results" / "cue_2stage__s0.json").read_text())
+    assert set(doc["evals"]) == {"cue"} and set(doc["evals"]["cue"]) == {"test", "test_shifted"}
+    met = doc["evals"]["cue"]["test"]["metrics"]
+    assert 0.0 <= met["miou"] <= 1.0 and met["seconds_per_cloud"] > 0
+    assert doc["params"] > 0 and doc["timing"]["train_s"] > 0
+    # two-stage: the classifier is the se run's, so the predictions (and mIoU) are identical
+    se_doc = json.loads((out / "results" / "se__s0.json").read_text())
+    assert se_doc["evals"]["se"]["test"]["metrics"]["miou"] == pytest.approx(met["miou"])
+    assert set(se_doc["evals"]) == {"se", "rg"}
+
+    # resume: nothing left to do; a deleted result is rebuilt from the kept model (no training)
+    capsys.readouterr()
+    assert run_sweep(cfg) == 0
+    assert "0 to run" in capsys.readouterr().out
+    model = out / "se" / "s1" / "model.pt"
+    stamp = model.stat().st_mtime_ns
+    (out / "results" / "se__s1.json").unlink()
+    assert run_sweep(cfg) == 0
+    assert model.stat().st_mtime_ns == stamp
+    assert (out / "results" / "se__s1.json").is_file()
+
+    summary = summarize(out)
+    rows = {(r["run"], r["method"], r["split"]): r for r in summary["rows"]}
+    assert rows[("se", "se", "test")]["metrics"]["miou"]["n"] == 2
+    assert rows[("cue_2stage", "cue", "test_shifted")]["metrics"]["miou"]["n"] == 1
+    md = (out / "summary.md").read_text()
+    assert "### test_shifted" in md and "| se | rg | 2 |" in md
+
+
+def test_sweep_config_errors(tmp_path: Path) -> None:
+    path = _sweep_file(tmp_path)
+    doc = yaml.safe_load(path.read_text())
+    doc["runs"][1]["seeds"] = [0, 5]  # the parent has no seed 5
+    path.write_text(yaml.safe_dump(doc))
+    with pytest.raises(ConfigError, match="lacks seeds"):
+        load_sweep(path)
+    doc["runs"][1]["seeds"] = [0]
+    doc["runs"][1]["set"]["optim.head_steps"] = 0  # two-stage needs a head stage
+    path.write_text(yaml.safe_dump(doc))
+    assert main(["plan", "--config", str(path)]) == 2
+    doc["runs"][0]["dataset"] = "nope"
+    path.write_text(yaml.safe_dump(doc))
+    with pytest.raises(ConfigError, match="dataset 'nope'"):
+        load_sweep(path)
