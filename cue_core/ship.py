@@ -6,7 +6,10 @@ reads ``RUN/model.pt`` (written by :mod:`cue_core.train`), writes
 ``cue_core/weights/<name>.pt`` (fp16 weights, same metadata) and ``cue_core/weights/<name>.md``
 (the model card: what it is, the exact training command, config, data seed, validation metrics,
 training time, package version and git hash). The card is rendered from the checkpoint's own
-metadata, so it cannot drift from the file.
+metadata, so it cannot drift from the file. With the training dataset at hand (``--data``, by
+default the directory the checkpoint was trained on) the *shipped fp16 file* is also scored on
+its validation split; those numbers go into the card and into ``<name>.json`` together with the
+dataset's full configuration, so a test can regenerate the split and check the file.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from typing import Any
 from cue_core.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from cue_core.errors import CueError
 
-__all__ = ["ship", "model_card", "main"]
+__all__ = ["ship", "model_card", "check_metrics", "main"]
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
@@ -83,8 +86,51 @@ def model_card(ckpt: Checkpoint, name: str) -> str:
     return "\n".join(lines)
 
 
-def ship(run_dir: str | Path, name: str, out_dir: str | Path = WEIGHTS_DIR) -> tuple[Path, Path]:
-    """Write ``<out_dir>/<name>.pt`` (fp16) and ``<name>.md`` from ``run_dir/model.pt``."""
+CHECK_METRICS = ("accuracy", "miou", "paper_ece", "auroc", "aurc", "fmr", "hit_ratio")
+
+
+def check_metrics(weights: str | Path, data: str | Path, split: str = "val") -> dict[str, Any]:
+    """Score a (shipped) checkpoint on ``split`` of dataset ``data`` (no bootstrap).
+
+    Returns:
+        ``{"split", "n_items", "dataset": DatasetConfig as a dict, "metrics": {...}}``.
+    """
+    from cue_core.config import to_dict
+    from cue_core.evaluate import FEATURE_TAU1, evaluate_features, evaluate_segmentation
+    from cue_core.pipeline import SegmentationPipeline
+    from cue_core.sim.dataset import SimDataset
+
+    ck = load_checkpoint(weights)
+    ds = SimDataset(data, split)
+    items = [ds[i] for i in range(len(ds))]
+    if ck.model.task == "segmentation":
+        metrics = evaluate_segmentation(SegmentationPipeline(ck), items, n_boot=0).metrics
+    else:
+        metrics = evaluate_features(ck, items, ck.method, n_boot=0,
+                                    tau1=FEATURE_TAU1.get(ck.domain, 0.1)).metrics
+    keep = {k: float(metrics[k]) for k in CHECK_METRICS if k in metrics}
+    return {"split": split, "n_items": len(items), "dataset": to_dict(ds.config),
+            "metrics": keep}
+
+
+def _check_section(check: dict[str, Any]) -> str:
+    rows = ", ".join(f"{k} {v:.4f}" for k, v in check["metrics"].items())
+    return ("\n## Metrics of this file (fp16) on the validation split\n\n"
+            f"{check['n_items']} {check['split']} items of the simulated dataset (seed "
+            f"{check['dataset'].get('seed')}, configuration in the `.json` beside this card): "
+            f"{rows}. `test/test_shipped_models.py` regenerates the split and checks them.\n")
+
+
+def ship(run_dir: str | Path, name: str, out_dir: str | Path = WEIGHTS_DIR,
+         data: str | Path | None = None) -> tuple[Path, Path]:
+    """Write ``<out_dir>/<name>.pt`` (fp16), ``<name>.md`` and, with a dataset, ``<name>.json``.
+
+    Args:
+        run_dir: training output directory holding ``model.pt``.
+        name: file stem (the names ``cue_core/weights/index.json`` expects).
+        out_dir: weights directory.
+        data: dataset directory for the check metrics; None = the training's, if it exists.
+    """
     ckpt = load_checkpoint(Path(run_dir) / "model.pt")
     out_dir = Path(out_dir)
     weights = save_checkpoint(
@@ -92,7 +138,14 @@ def ship(run_dir: str | Path, name: str, out_dir: str | Path = WEIGHTS_DIR) -> t
         class_names=ckpt.class_names, class_colors=ckpt.class_colors,
         input_fields=ckpt.input_fields, inference=ckpt.inference, meta=ckpt.meta, half=True)
     card = out_dir / f"{name}.md"
-    card.write_text(model_card(ckpt, name))
+    text = model_card(ckpt, name)
+    data = data if data is not None else ckpt.meta.get("data")
+    if data and (Path(data) / "manifest.json").is_file():
+        check = {"name": name, "method": ckpt.method, "domain": ckpt.domain,
+                 **check_metrics(weights, data)}
+        (out_dir / f"{name}.json").write_text(json.dumps(check, indent=1) + "\n")
+        text += _check_section(check)
+    card.write_text(text)
     return weights, card
 
 
@@ -107,9 +160,12 @@ def main(argv: list[str] | None = None) -> int:
                              "(the names cue_core/weights/index.json expects)")
     parser.add_argument("--out", default=str(WEIGHTS_DIR),
                         help="weights directory (default: the package's cue_core/weights)")
+    parser.add_argument("--data", default=None,
+                        help="dataset whose val split scores the shipped file (default: the "
+                             "one the checkpoint was trained on, when it still exists)")
     args = parser.parse_args(argv)
     try:
-        weights, card = ship(args.run_dir, args.name, args.out)
+        weights, card = ship(args.run_dir, args.name, args.out, args.data)
     except CueError as err:
         print(f"ship: {err}", file=sys.stderr)
         return 1

@@ -28,6 +28,10 @@ A sweep file (``SweepConfig``)::
         seeds: [0, 1, 2]
         init_from: indoor_seg_se         # same seed's checkpoint initialises the network
         set: {method.two_stage: true, optim.steps: 0, optim.head_steps: 300}
+      - name: shipped_indoor_se                # evaluate a file, train nothing
+        checkpoint: cue_core/weights/indoor_se.pt
+        dataset: indoor
+        evaluate: [se, temp_scaling]
 
 Every run's directory ``OUT/<name>/s<seed>/`` holds ``config.yaml`` (the merged training
 config), ``train.log``, ``model.pt`` and ``eval/<method>_<split>/results.json`` + figures.
@@ -79,6 +83,7 @@ class RunSpec:
 
     name: str = ""
     config: str = ""  # training YAML (cue_core.train.TrainConfig)
+    checkpoint: str = ""  # instead of config: evaluate this file only (e.g. a shipped model)
     dataset: str = ""  # a key of SweepConfig.datasets
     seeds: list[int] = field(default_factory=lambda: [0])
     set: dict[str, Any] = field(default_factory=dict)  # dotted overrides, e.g. optim.steps
@@ -90,8 +95,12 @@ class RunSpec:
     def validate(self) -> None:
         if not self.name or "/" in self.name:
             raise ConfigError(f"run name {self.name!r}: non-empty, no '/'")
-        if not self.config:
-            raise ConfigError(f"run {self.name}: 'config' is required")
+        if bool(self.config) == bool(self.checkpoint):
+            raise ConfigError(f"run {self.name}: give exactly one of 'config' (train) and "
+                              "'checkpoint' (evaluate only)")
+        if self.checkpoint and (self.init_from or self.set):
+            raise ConfigError(f"run {self.name}: a 'checkpoint' run trains nothing "
+                              "(no init_from, no set)")
         if not self.seeds:
             raise ConfigError(f"run {self.name}: at least one seed")
         for s in self.splits:
@@ -218,6 +227,10 @@ def check_configs(cfg: SweepConfig) -> None:
     from cue_core.train import TrainConfig
 
     for job in plan_jobs(cfg):
+        if job.run.checkpoint:
+            if not Path(job.run.checkpoint).is_file():
+                raise ConfigError(f"{job.key}: checkpoint {job.run.checkpoint} does not exist")
+            continue
         try:
             from_dict(TrainConfig, training_config(job), where=job.key)
         except ConfigError as err:
@@ -242,13 +255,15 @@ def run_job(cfg: SweepConfig, job: Job) -> dict[str, Any]:
 
     job.dir.mkdir(parents=True, exist_ok=True)
     log = job.dir / "train.log"
-    merged = job.dir / "config.yaml"
-    merged.write_text(yaml.safe_dump(training_config(job), sort_keys=False))
-    model = job.dir / "model.pt"
     timing_file = job.dir / "timing.json"
     timing = json.loads(timing_file.read_text()) if timing_file.is_file() else {}
     py = sys.executable
-    if not model.is_file():
+    if job.run.checkpoint:
+        model, merged = Path(job.run.checkpoint), None
+    else:
+        model, merged = job.dir / "model.pt", job.dir / "config.yaml"
+        merged.write_text(yaml.safe_dump(training_config(job), sort_keys=False))
+    if merged is not None and not model.is_file():
         cmd = [py, "-m", "cue_core.train", "--config", str(merged), "--out", str(job.dir),
                "--data", str(job.data), "--threads", str(cfg.threads), "--no-progress"]
         if (job.dir / "state.pt").is_file():
@@ -258,7 +273,7 @@ def run_job(cfg: SweepConfig, job: Job) -> dict[str, Any]:
     ck = torch.load(model, map_location="cpu", weights_only=False)
     meta = ck.get("meta", {})
     params = int(sum(v.numel() for v in ck["state_dict"].values() if hasattr(v, "numel")))
-    methods = job.run.evaluate or [str(ck.get("method") or _config_method(merged))]
+    methods = job.run.evaluate or [str(ck.get("method"))]
     evals: dict[str, dict[str, Any]] = {}
     for m in methods:
         for split in job.run.splits:
@@ -276,7 +291,8 @@ def run_job(cfg: SweepConfig, job: Job) -> dict[str, Any]:
                 timing_file.write_text(json.dumps(timing))
             evals.setdefault(m, {})[split] = json.loads(res.read_text())
     doc = {
-        "run": job.run.name, "seed": job.seed, "config": job.run.config, "set": job.run.set,
+        "run": job.run.name, "seed": job.seed, "config": job.run.config or None,
+        "checkpoint": str(model), "set": job.run.set,
         "init_from": job.parent_key, "dataset": str(job.data), "dir": str(job.dir),
         "val": meta.get("val"), "timing": timing,
         "params": params, "train_seconds": meta.get("train_seconds"), "step": meta.get("step"),
@@ -289,10 +305,6 @@ def run_job(cfg: SweepConfig, job: Job) -> dict[str, Any]:
     tmp.write_text(json.dumps(doc, indent=1, default=float))
     tmp.replace(job.result)
     return doc
-
-
-def _config_method(path: Path) -> str:
-    return str((yaml.safe_load(path.read_text()) or {}).get("method", {}).get("name", "se"))
 
 
 def _headline(doc: dict[str, Any]) -> str:
@@ -385,10 +397,10 @@ def summarize(out: str | Path) -> dict[str, Any]:
     """Aggregate ``OUT/results/*.json``: per (run, method, split) mean and spread over seeds."""
     out = Path(out)
     groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
-    extra: dict[str, dict[str, list[float]]] = {}
+    extra: dict[str, dict[str, Any]] = {}
     for f in sorted((out / "results").glob("*.json")):
         doc = json.loads(f.read_text())
-        ex = extra.setdefault(doc["run"], {"train_s": [], "seeds": []})
+        ex = extra.setdefault(doc["run"], {"train_s": [], "seeds": [], "params": doc.get("params")})
         ex["train_s"].append(float(doc["timing"].get("train_s", float("nan"))))
         ex["seeds"].append(doc["seed"])
         for m, by_split in doc["evals"].items():
@@ -398,7 +410,7 @@ def summarize(out: str | Path) -> dict[str, Any]:
     for (run, m, s), mets in sorted(groups.items()):
         keys = sorted({k for d in mets for k, v in d.items() if isinstance(v, (int, float))})
         rows.append({"run": run, "method": m, "split": s, "seeds": sorted(extra[run]["seeds"]),
-                     "train_s": _stats(extra[run]["train_s"]),
+                     "params": extra[run]["params"], "train_s": _stats(extra[run]["train_s"]),
                      "metrics": {k: _stats([d.get(k) for d in mets]) for k in keys}})
     summary = {"format": "cue_sweep_summary", "rows": rows}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
@@ -406,30 +418,55 @@ def summarize(out: str | Path) -> dict[str, Any]:
     return summary
 
 
+def _cell(st: dict[str, Any] | None, digits: int = 3) -> str:
+    if st is None or st["n"] == 0:
+        return ""
+    if st["n"] > 1:
+        return f"{st['mean']:.{digits}f} ± {st['std']:.{digits}f}"
+    return f"{st['mean']:.{digits}f}"
+
+
+def _group(run: str) -> str:
+    """``outdoor_seg_cue_2stage`` -> ``outdoor_seg`` (domain and task)."""
+    return "_".join(run.split("_")[:2])
+
+
+RESHAPED = ("paper_ece", "paper_ece_squared", "paper_ece_sqrt", "paper_ece_one_minus_maxprob")
+
+
 def summary_markdown(summary: dict[str, Any]) -> str:
-    """One Markdown table per split: mean +- std (n seeds) of the headline metrics."""
-    lines = []
-    for split in SPLITS:
-        rows = [r for r in summary["rows"] if r["split"] == split]
-        if not rows:
-            continue
-        feat = all("fmr" in r["metrics"] for r in rows)
-        cols = FEAT_METRICS if feat else SEG_METRICS
-        lines += [f"### {split}", "", "| run | method | seeds | " + " | ".join(cols) + " |",
-                  "|---|---|---:|" + "---:|" * len(cols)]
-        for r in rows:
-            cells = []
-            for c in cols:
-                st = r["metrics"].get(c)
-                if st is None or st["n"] == 0:
-                    cells.append("")
-                elif st["n"] > 1:
-                    cells.append(f"{st['mean']:.3f} ± {st['std']:.3f}")
-                else:
-                    cells.append(f"{st['mean']:.3f}")
-            lines.append(f"| {r['run']} | {r['method']} | {len(r['seeds'])} | "
-                         + " | ".join(cells) + " |")
-        lines.append("")
+    """Per (domain, task) and split: mean ± std over seeds of the headline metrics."""
+    lines: list[str] = []
+    rows_all = summary["rows"]
+    for group in sorted({_group(r["run"]) for r in rows_all}):
+        for split in SPLITS:
+            rows = [r for r in rows_all if _group(r["run"]) == group and r["split"] == split]
+            if not rows:
+                continue
+            feat = any("fmr" in r["metrics"] for r in rows)
+            cols = FEAT_METRICS if feat else SEG_METRICS
+            lines += [f"### {group} — {split}", "",
+                      "| run | scored as | seeds | " + " | ".join(cols)
+                      + " | params (M) | train (min) |",
+                      "|---|---|---:|" + "---:|" * (len(cols) + 2)]
+            for r in rows:
+                cells = [_cell(r["metrics"].get(c), 4 if c == "seconds_per_cloud" else 3)
+                         for c in cols]
+                params = f"{r['params'] / 1e6:.2f}" if r.get("params") else ""
+                tmin = r["train_s"]
+                tm = f"{tmin['mean'] / 60:.1f}" if tmin["n"] else ""
+                lines.append(f"| {r['run']} | {r['method']} | {len(r['seeds'])} | "
+                             + " | ".join(cells) + f" | {params} | {tm} |")
+            lines.append("")
+            if not feat:
+                lines += [f"paper-ECE of the same scores reshaped ({group}, {split}):", "",
+                          "| run | scored as | " + " | ".join(RESHAPED) + " |",
+                          "|---|---|" + "---:|" * len(RESHAPED)]
+                for r in rows:
+                    lines.append(f"| {r['run']} | {r['method']} | "
+                                 + " | ".join(_cell(r["metrics"].get(c)) for c in RESHAPED)
+                                 + " |")
+                lines.append("")
     return "\n".join(lines)
 
 

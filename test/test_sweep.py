@@ -72,12 +72,23 @@ def test_sweep_runs_resumes_and_summarizes(tmp_path: Path,
     assert model.stat().st_mtime_ns == stamp
     assert (out / "results" / "se__s1.json").is_file()
 
+    # an evaluate-only run of an existing file, added to the finished sweep
+    from cue_core.sweep import RunSpec
+    cfg.runs.append(RunSpec(name="file_se", checkpoint=str(out / "se" / "s0" / "model.pt"),
+                            dataset="tiny", evaluate=["temp_scaling"], splits=["test"]))
+    cfg.validate()
+    assert run_sweep(cfg) == 0
+    doc = json.loads((out / "results" / "file_se__s0.json").read_text())
+    assert doc["evals"]["temp_scaling"]["test"]["metrics"]["miou"] == pytest.approx(
+        se_doc["evals"]["se"]["test"]["metrics"]["miou"])
+    assert model.stat().st_mtime_ns == stamp
+
     summary = summarize(out)
     rows = {(r["run"], r["method"], r["split"]): r for r in summary["rows"]}
     assert rows[("se", "se", "test")]["metrics"]["miou"]["n"] == 2
     assert rows[("cue_2stage", "cue", "test_shifted")]["metrics"]["miou"]["n"] == 1
     md = (out / "summary.md").read_text()
-    assert "### test_shifted" in md and "| se | rg | 2 |" in md
+    assert "### cue_2stage — test_shifted" in md and "| se | rg | 2 |" in md
 
 
 def test_sweep_config_errors(tmp_path: Path) -> None:
@@ -91,6 +102,11 @@ def test_sweep_config_errors(tmp_path: Path) -> None:
     doc["runs"][1]["set"]["optim.head_steps"] = 0  # two-stage needs a head stage
     path.write_text(yaml.safe_dump(doc))
     assert main(["plan", "--config", str(path)]) == 2
+    doc["runs"][1]["checkpoint"] = "x.pt"  # both config and checkpoint
+    path.write_text(yaml.safe_dump(doc))
+    with pytest.raises(ConfigError, match="exactly one"):
+        load_sweep(path)
+    del doc["runs"][1]["checkpoint"]
     doc["runs"][0]["dataset"] = "nope"
     path.write_text(yaml.safe_dump(doc))
     with pytest.raises(ConfigError, match="dataset 'nope'"):

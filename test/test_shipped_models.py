@@ -1,0 +1,58 @@
+"""The shipped models: every index entry loads, and a shipped file reproduces its model card.
+
+``python -m cue_core.ship`` scores the fp16 file on its dataset's validation split and writes
+the numbers (and the dataset's full configuration) into ``<name>.json`` beside the card. Here the
+split is regenerated from that configuration by the simulator and the shipped file scored again.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from cue_core.checkpoint import load_checkpoint
+from cue_core.config import from_dict
+from cue_core.evaluate import evaluate_segmentation
+from cue_core.pipeline import SegmentationPipeline
+from cue_core.resources import weights_path
+from cue_core.shipped import load_index
+from cue_core.sim import DatasetConfig
+from cue_core.sim.dataset import generate_split
+
+# the cheapest shipped segmentation model to re-check (indoor val scans generate fastest)
+CHECKED = ("indoor_se", "outdoor_se")
+
+
+def _check_file():
+    for name in CHECKED:
+        try:
+            return name, json.loads(weights_path(f"{name}.json").read_text())
+        except Exception:  # noqa: BLE001 - not shipped with a check file
+            continue
+    pytest.fail(f"none of {CHECKED} is shipped with its <name>.json check metrics")
+
+
+def test_every_index_entry_loads_with_its_card():
+    for domain, methods in load_index().items():
+        for method, file in methods.items():
+            ck = load_checkpoint(weights_path(file))
+            assert ck.domain == domain
+            assert ck.method == ("se" if method == "temp_scaling" else method)
+            card = weights_path(file.replace(".pt", ".md")).read_text()
+            assert f"method: `{ck.method}`" in card
+
+
+def test_shipped_model_reproduces_its_card_metrics():
+    name, check = _check_file()
+    card = weights_path(f"{name}.md").read_text()
+    for key in ("accuracy", "miou"):
+        assert f"{key} {check['metrics'][key]:.4f}" in card  # the card states these numbers
+    cfg = from_dict(DatasetConfig, check["dataset"])
+    scans = list(generate_split(cfg, check["split"]))
+    assert len(scans) == check["n_items"] >= 60  # the issue's minimum validation size
+    pipe = SegmentationPipeline(load_checkpoint(weights_path(f"{name}.pt")))
+    got = evaluate_segmentation(pipe, scans, n_boot=0).metrics
+    assert got["accuracy"] == pytest.approx(check["metrics"]["accuracy"], abs=0.005)
+    assert got["miou"] == pytest.approx(check["metrics"]["miou"], abs=0.005)
+    assert got["auroc"] == pytest.approx(check["metrics"]["auroc"], abs=0.01)
