@@ -132,7 +132,7 @@ def evaluate_segmentation(
         reshaped["paper_ece_sqrt"].update(np.sqrt(u), pred[valid], label[valid])
         if res.probs is not None:
             reshaped["paper_ece_one_minus_maxprob"].update(
-                1.0 - res.probs[valid].max(axis=1), pred[valid], label[valid])
+                1.0 - res.probs.max(axis=1), pred[valid], label[valid])  # probs: valid rows
         keep = valid & (label != IGNORE)
         us.append(res.uncertainty[keep])
         cs.append(res.confidence[keep])

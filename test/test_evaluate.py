@@ -190,3 +190,26 @@ def test_cli_on_shifted_split_and_method_override(seg_model, tmp_path, capsys):
     code = main(["--checkpoint", str(ckpt), "--data", str(root), "--out", str(out),
                  "--method", "au", "--no-figures"])
     assert code == 2 and "heads" in capsys.readouterr().err
+
+
+def test_depth_scans_with_holes_and_reshaped_scores(tmp_path):
+    """Organized depth clouds (NaN pixels) evaluate; the reshaped paper-ECEs are computed."""
+    from cue_core.evaluate import evaluate_segmentation
+    from cue_core.metrics import PaperECE
+
+    root = tiny_scans(tmp_path / "d", domain="indoor", n_test=1)
+    res = Trainer(tiny_config("se", domain="indoor"), tmp_path / "m", data_dir=root,
+                  progress=False).run()
+    scan = SimDataset(root, "test")[0]
+    assert not np.isfinite(scan.xyz).all()  # holes in the depth image
+    pipe = SegmentationPipeline.from_checkpoint(res.checkpoint)
+    m = evaluate_segmentation(pipe, [scan], n_boot=0).metrics
+    r = pipe.run(scan.xyz, scan.intensity, keep_probs=True)
+    v = r.valid
+    u, pred, lab = r.uncertainty[v].astype(np.float64), r.label[v], scan.label[v]
+    for key, scores in (("paper_ece", u), ("paper_ece_squared", u ** 2),
+                        ("paper_ece_one_minus_maxprob", 1.0 - r.probs.max(1))):
+        acc = PaperECE()
+        acc.update(scores, pred, lab)
+        assert m[key] == pytest.approx(acc.compute().ece), key
+    assert m["seconds_per_cloud"] > 0

@@ -9,7 +9,7 @@
 out: runs/sweep
 threads: 1
 jobs: 2
-n_boot: 100
+n_boot: 0            # spread over seeds instead (a 1.5M-point bootstrap costs ~100 s per evaluation here)
 order: seed
 datasets:
   outdoor: {domain: outdoor, kind: scans, seed: 0, n_train: 160, n_val: 60, n_test: 60,
@@ -26,13 +26,20 @@ datasets:
   outdoor_pairs: {domain: outdoor, kind: pairs, seed: 0, n_train: 24, n_val: 6, n_test: 12,
                   n_shifted: 12, scans_per_scene: 4}
 runs:
-  # ---- outdoor LiDAR segmentation ----
+  # ---- segmentation: se (serves se, temp_scaling, rg) ----
   - name: outdoor_seg_se
     config: config/train/outdoor_segmentation_se.yaml
     dataset: outdoor
     seeds: [0, 1, 2]
     set: {optim.steps: 400, val_every: 100000}
     evaluate: [se, temp_scaling, rg]
+  - name: indoor_seg_se
+    config: config/train/indoor_segmentation_se.yaml
+    dataset: indoor
+    seeds: [0, 1, 2]
+    set: {optim.steps: 1500, val_every: 100000}
+    evaluate: [se, temp_scaling, rg]
+  # ---- segmentation: CUE family, variance heads on the frozen se network ----
   - name: outdoor_seg_cue_plus_2stage
     config: config/train/outdoor_segmentation_cue_plus.yaml
     dataset: outdoor
@@ -51,49 +58,6 @@ runs:
     seeds: [0, 1, 2]
     init_from: outdoor_seg_se
     set: {method.two_stage: true, optim.steps: 0, optim.head_steps: 200, val_every: 100000}
-  - name: outdoor_seg_mcd
-    config: config/train/outdoor_segmentation_mcd.yaml
-    dataset: outdoor
-    seeds: [0, 1, 2]
-    set: {optim.steps: 400, val_every: 100000, method.mc_passes: 16}
-  - name: outdoor_seg_cue_plus_joint
-    config: config/train/outdoor_segmentation_cue_plus.yaml
-    dataset: outdoor
-    seeds: [0]
-    set: {optim.steps: 400, val_every: 100000}
-  - name: outdoor_seg_aux_error
-    config: config/train/outdoor_segmentation_aux_error.yaml
-    dataset: outdoor
-    seeds: [0]
-    init_from: outdoor_seg_se
-    set: {optim.steps: 0, optim.head_steps: 200, val_every: 100000}
-  - name: outdoor_seg_cue_joint
-    config: config/train/outdoor_segmentation_cue.yaml
-    dataset: outdoor
-    seeds: [0]
-    set: {optim.steps: 400, val_every: 100000}
-  - name: outdoor_seg_au
-    config: config/train/outdoor_segmentation_au.yaml
-    dataset: outdoor
-    seeds: [0]
-    set: {optim.steps: 400, val_every: 100000}
-  - name: outdoor_seg_dul
-    config: config/train/outdoor_segmentation_dul.yaml
-    dataset: outdoor
-    seeds: [0]
-    set: {optim.steps: 400, val_every: 100000}
-  - name: outdoor_seg_rul
-    config: config/train/outdoor_segmentation_rul.yaml
-    dataset: outdoor
-    seeds: [0]
-    set: {optim.steps: 400, val_every: 100000}
-  # ---- indoor depth-camera segmentation ----
-  - name: indoor_seg_se
-    config: config/train/indoor_segmentation_se.yaml
-    dataset: indoor
-    seeds: [0, 1, 2]
-    set: {optim.steps: 1500, val_every: 100000}
-    evaluate: [se, temp_scaling, rg]
   - name: indoor_seg_cue_plus_2stage
     config: config/train/indoor_segmentation_cue_plus.yaml
     dataset: indoor
@@ -112,37 +76,6 @@ runs:
     seeds: [0, 1, 2]
     init_from: indoor_seg_se
     set: {method.two_stage: true, optim.steps: 0, optim.head_steps: 200, val_every: 100000}
-  - name: indoor_seg_mcd
-    config: config/train/indoor_segmentation_mcd.yaml
-    dataset: indoor
-    seeds: [0, 1, 2]
-    set: {optim.steps: 1500, val_every: 100000, method.mc_passes: 16}
-  - name: indoor_seg_cue_plus_joint
-    config: config/train/indoor_segmentation_cue_plus.yaml
-    dataset: indoor
-    seeds: [0]
-    set: {optim.steps: 1500, val_every: 100000}
-  - name: indoor_seg_aux_error
-    config: config/train/indoor_segmentation_aux_error.yaml
-    dataset: indoor
-    seeds: [0]
-    init_from: indoor_seg_se
-    set: {optim.steps: 0, optim.head_steps: 200, val_every: 100000}
-  - name: indoor_seg_au
-    config: config/train/indoor_segmentation_au.yaml
-    dataset: indoor
-    seeds: [0]
-    set: {optim.steps: 1500, val_every: 100000}
-  - name: indoor_seg_dul
-    config: config/train/indoor_segmentation_dul.yaml
-    dataset: indoor
-    seeds: [0]
-    set: {optim.steps: 1500, val_every: 100000}
-  - name: indoor_seg_rul
-    config: config/train/indoor_segmentation_rul.yaml
-    dataset: indoor
-    seeds: [0]
-    set: {optim.steps: 1500, val_every: 100000}
   # ---- geometric features: mu (FCGF hardest-contrastive) once, variance heads per method ----
   - name: indoor_feat_cue
     config: config/train/indoor_features_cue.yaml
@@ -178,3 +111,71 @@ runs:
     seeds: [0]
     init_from: outdoor_feat_cue
     set: {optim.steps: 0}
+  # ---- segmentation: MC dropout, joint CUE training, the other baselines ----
+  - name: outdoor_seg_mcd
+    config: config/train/outdoor_segmentation_mcd.yaml
+    dataset: outdoor
+    seeds: [0, 1, 2]
+    set: {optim.steps: 400, val_every: 100000, method.mc_passes: 16}
+  - name: indoor_seg_mcd
+    config: config/train/indoor_segmentation_mcd.yaml
+    dataset: indoor
+    seeds: [0, 1, 2]
+    set: {optim.steps: 1500, val_every: 100000, method.mc_passes: 16}
+  - name: outdoor_seg_cue_plus_joint
+    config: config/train/outdoor_segmentation_cue_plus.yaml
+    dataset: outdoor
+    seeds: [0]
+    set: {optim.steps: 400, val_every: 100000}
+  - name: indoor_seg_cue_plus_joint
+    config: config/train/indoor_segmentation_cue_plus.yaml
+    dataset: indoor
+    seeds: [0]
+    set: {optim.steps: 1500, val_every: 100000}
+  - name: outdoor_seg_aux_error
+    config: config/train/outdoor_segmentation_aux_error.yaml
+    dataset: outdoor
+    seeds: [0]
+    init_from: outdoor_seg_se
+    set: {optim.steps: 0, optim.head_steps: 200, val_every: 100000}
+  - name: indoor_seg_aux_error
+    config: config/train/indoor_segmentation_aux_error.yaml
+    dataset: indoor
+    seeds: [0]
+    init_from: indoor_seg_se
+    set: {optim.steps: 0, optim.head_steps: 200, val_every: 100000}
+  - name: outdoor_seg_cue_joint
+    config: config/train/outdoor_segmentation_cue.yaml
+    dataset: outdoor
+    seeds: [0]
+    set: {optim.steps: 400, val_every: 100000}
+  - name: outdoor_seg_au
+    config: config/train/outdoor_segmentation_au.yaml
+    dataset: outdoor
+    seeds: [0]
+    set: {optim.steps: 400, val_every: 100000}
+  - name: indoor_seg_au
+    config: config/train/indoor_segmentation_au.yaml
+    dataset: indoor
+    seeds: [0]
+    set: {optim.steps: 1500, val_every: 100000}
+  - name: outdoor_seg_dul
+    config: config/train/outdoor_segmentation_dul.yaml
+    dataset: outdoor
+    seeds: [0]
+    set: {optim.steps: 400, val_every: 100000}
+  - name: indoor_seg_dul
+    config: config/train/indoor_segmentation_dul.yaml
+    dataset: indoor
+    seeds: [0]
+    set: {optim.steps: 1500, val_every: 100000}
+  - name: outdoor_seg_rul
+    config: config/train/outdoor_segmentation_rul.yaml
+    dataset: outdoor
+    seeds: [0]
+    set: {optim.steps: 400, val_every: 100000}
+  - name: indoor_seg_rul
+    config: config/train/indoor_segmentation_rul.yaml
+    dataset: indoor
+    seeds: [0]
+    set: {optim.steps: 1500, val_every: 100000}
