@@ -23,7 +23,8 @@ registration:
     keep_fraction: 0.5
     min_confidence: 0.5
     calibration: ""              # correspondence calibration JSON (cue_core.calibration)
-    checkpoint:
+    domain: outdoor              # outdoor | indoor: shipped feature models of an empty checkpoint
+    checkpoint:                  # "" = the shipped <domain> model of that method, if any
       cue: ""
       cue_plus: ""
       cue_plus_summed: ""

@@ -6,6 +6,8 @@ The shipped models live under ``cue_core/weights`` (package data) with a small i
     {"format": "cue_weights_index", "version": 1,
      "models": {"outdoor": {"se": "outdoor_se.pt", "temp_scaling": "outdoor_se.pt", ...}}}
 
+Geometric-feature models sit under the same domains with keys ``features_<method>`` (e.g.
+``"features_cue_plus": "outdoor_features_cue_plus.pt"``; the registration node's default).
 ``temp_scaling`` shares the ``se`` file (same network, its temperature is stored in the
 checkpoint). A directory of one's own with the same ``index.json`` layout can stand in for the
 shipped one (the segmenter's ``model_dir`` parameter). Doc: the index is the one place the shipped
@@ -31,6 +33,7 @@ __all__ = [
     "SHIPPED_METHODS",
     "load_index",
     "shipped_checkpoint",
+    "shipped_feature_checkpoint",
     "resolve_checkpoint",
     "load_segmentation_pipeline",
 ]
@@ -113,6 +116,15 @@ def shipped_checkpoint(domain: str, method: str, root: str | Path | None = None)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} listed for {domain}/{method} does not exist")
     return path
+
+
+def shipped_feature_checkpoint(domain: str, method: str, root: str | Path | None = None) -> Path:
+    """The shipped geometric-feature model of ``(domain, method)`` (index key ``features_<m>``).
+
+    Raises:
+        CheckpointError: none is shipped for the pair.
+    """
+    return shipped_checkpoint(domain, f"features_{method}", root)
 
 
 def resolve_checkpoint(

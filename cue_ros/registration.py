@@ -54,6 +54,7 @@ from cue_core.registration import (
     NETWORK_METHODS, NetworkFeatures, PointFeatures, Registrar, RegistrationConfig,
     RegistrationResult, compose_covariance, pose_covariance,
 )
+from cue_core.shipped import shipped_feature_checkpoint
 from cue_ros.pointcloud import create_cloud_from_array, read_points_numpy
 
 __all__ = ["RegistrationNode", "NodeConfig", "main", "euler_matrix", "matrix_quaternion"]
@@ -78,8 +79,11 @@ class NodeConfig:
     publish_tf: bool = True
     # Correspondence calibration file (cue_core.calibration JSON); "" = uncalibrated.
     calibration: str = ""
-    # Feature checkpoints per network method ("" = none); none / rg use network_features'.
+    # Feature checkpoints per network method ("" = the shipped model of `domain`, if any);
+    # none / rg use network_features'.
     checkpoint: dict[str, str] = field(default_factory=lambda: {m: "" for m in NETWORK_METHODS})
+    # Which shipped feature models an empty checkpoint means: outdoor LiDAR or indoor depth.
+    domain: Literal["outdoor", "indoor"] = "outdoor"
     network_features: Literal["cue", "cue_plus", "cue_plus_summed", "mcd"] = "cue"
     # Input QoS and output queue depth.
     input_qos: Literal["sensor", "reliable"] = "sensor"
@@ -113,6 +117,7 @@ _DESCRIPTIONS = {
     "min_inlier_ratio": "reject below this share of RANSAC inliers among kept matches",
     "sensor_extrinsic": "sensor pose in base_frame: x y z (m) roll pitch yaw (rad)",
     "reference": "register to the previous accepted scan or to a keyframe",
+    "domain": "outdoor | indoor: the shipped feature models an empty checkpoint.<method> uses",
 }
 _TYPES = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
           float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
@@ -269,8 +274,12 @@ class RegistrationNode(Node):
         if reg.features == "network":
             need = reg.method if reg.method in NETWORK_METHODS else ncfg.network_features
             if not ncfg.checkpoint.get(need):
-                raise ConfigError(f"method {reg.method!r} with features 'network' needs "
-                                  f"parameter checkpoint.{need}")
+                try:
+                    ncfg.checkpoint[need] = str(shipped_feature_checkpoint(ncfg.domain, need))
+                except CueError as err:
+                    raise ConfigError(f"method {reg.method!r} with features 'network' needs "
+                                      f"parameter checkpoint.{need} (no shipped {ncfg.domain} "
+                                      f"{need} feature model: {err})") from err
         if reg.gating == "threshold" and reg.method != "none" and not ncfg.calibration:
             raise ConfigError("gating 'threshold' needs a correspondence calibration file "
                               "(parameter calibration)")

@@ -82,7 +82,7 @@ def test_invalid_parameters_are_refused_with_the_reason(node) -> None:
         ({"method": "cue"}, "needs features 'network'"),
         ({"reference": "sometimes"}, "reference"),
         ({"sensor_extrinsic": [0.0, 1.0]}, "6 numbers"),
-        ({"features": "network"}, "checkpoint.cue"),
+        ({"features": "network", "network_features": "mcd"}, "checkpoint.mcd"),
         ({"method": "proxy", "gating": "threshold"}, "calibration"),
         ({"checkpoint.cue": "/nonexistent.pt", "features": "network"}, "does not exist"),
     ]
