@@ -16,6 +16,9 @@ datasets:
             n_shifted: 60, scans_per_scene: 3}
   indoor: {domain: indoor, kind: scans, seed: 0, n_train: 240, n_val: 60, n_test: 60,
            n_shifted: 60, scans_per_scene: 3}
+  # the same val / test / shifted scans (they depend on the seed and split only), 24 train scans
+  indoor_small: {domain: indoor, kind: scans, seed: 0, n_train: 24, n_val: 60, n_test: 60,
+                 n_shifted: 60, scans_per_scene: 3}
   # feature pairs: the feature configs' sensors, more test pairs
   indoor_pairs: {domain: indoor, kind: pairs, seed: 0, n_train: 24, n_val: 6, n_test: 12,
                  n_shifted: 12, scans_per_scene: 4, camera: {width: 96, height: 72},
@@ -179,3 +182,64 @@ runs:
     dataset: indoor
     seeds: [0]
     set: {optim.steps: 1500, val_every: 100000}
+  # ---- investigation (heads on the frozen se network unless "joint") ----
+  - name: outdoor_seg_cue_plus_2stage_detach_cap
+    config: config/train/outdoor_segmentation_cue_plus.yaml
+    dataset: outdoor
+    seeds: [0, 1, 2]
+    init_from: outdoor_seg_se
+    set: {method.two_stage: true, method.loss_variant: detach_pn, method.var_cap: 0.1,
+          optim.steps: 0, optim.head_steps: 200, val_every: 100000}
+  - name: indoor_seg_cue_plus_2stage_detach_cap
+    config: config/train/indoor_segmentation_cue_plus.yaml
+    dataset: indoor
+    seeds: [0, 1, 2]
+    init_from: indoor_seg_se
+    set: {method.two_stage: true, method.loss_variant: detach_pn, method.var_cap: 0.1,
+          optim.steps: 0, optim.head_steps: 200, val_every: 100000}
+  - name: outdoor_seg_cue_plus_2stage_k3
+    config: config/train/outdoor_segmentation_cue_plus.yaml
+    dataset: outdoor
+    seeds: [0]
+    init_from: outdoor_seg_se
+    set: {model.rank: 3, method.two_stage: true, optim.steps: 0, optim.head_steps: 200,
+          val_every: 100000}
+  - name: indoor_seg_cue_plus_2stage_k3
+    config: config/train/indoor_segmentation_cue_plus.yaml
+    dataset: indoor
+    seeds: [0]
+    init_from: indoor_seg_se
+    set: {model.rank: 3, method.two_stage: true, optim.steps: 0, optim.head_steps: 200,
+          val_every: 100000}
+  - name: outdoor_seg_cue_2stage_all_anchors
+    config: config/train/outdoor_segmentation_cue.yaml
+    dataset: outdoor
+    seeds: [0]
+    init_from: outdoor_seg_se
+    set: {method.ces_boundary_only: false, method.two_stage: true, optim.steps: 0,
+          optim.head_steps: 200, val_every: 100000}
+  - name: indoor_seg_cue_2stage_all_anchors
+    config: config/train/indoor_segmentation_cue.yaml
+    dataset: indoor
+    seeds: [0]
+    init_from: indoor_seg_se
+    set: {method.ces_boundary_only: false, method.two_stage: true, optim.steps: 0,
+          optim.head_steps: 200, val_every: 100000}
+  - name: indoor_seg_cue_plus_joint_lambda0.1
+    config: config/train/indoor_segmentation_cue_plus.yaml
+    dataset: indoor
+    seeds: [0]
+    set: {method.metric_weight: 0.1, optim.steps: 1500, val_every: 100000}
+  # over-confident regime: long training on a small train set (same val / test scans)
+  - name: indoor_seg_se_small_long
+    config: config/train/indoor_segmentation_se.yaml
+    dataset: indoor_small
+    seeds: [0]
+    set: {optim.steps: 3000, val_every: 100000}
+    evaluate: [se, temp_scaling]
+  - name: indoor_seg_cue_plus_2stage_small_long
+    config: config/train/indoor_segmentation_cue_plus.yaml
+    dataset: indoor_small
+    seeds: [0]
+    init_from: indoor_seg_se_small_long
+    set: {method.two_stage: true, optim.steps: 0, optim.head_steps: 200, val_every: 100000}
