@@ -21,6 +21,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from cue_core.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from cue_core.errors import CueError
 
@@ -104,13 +106,15 @@ def check_metrics(weights: str | Path, data: str | Path, split: str = "val") -> 
     ds = SimDataset(data, split)
     items = [ds[i] for i in range(len(ds))]
     if ck.model.task == "segmentation":
-        metrics = evaluate_segmentation(SegmentationPipeline(ck), items, n_boot=0).metrics
+        ev: Any = evaluate_segmentation(SegmentationPipeline(ck), items, n_boot=0)
     else:
-        metrics = evaluate_features(ck, items, ck.method, n_boot=0,
-                                    tau1=FEATURE_TAU1.get(ck.domain, 0.1)).metrics
-    keep = {k: float(metrics[k]) for k in CHECK_METRICS if k in metrics}
+        ev = evaluate_features(ck, items, ck.method, n_boot=0,
+                               tau1=FEATURE_TAU1.get(ck.domain, 0.1))
+    keep = {k: float(ev.metrics[k]) for k in CHECK_METRICS if k in ev.metrics}
+    # the raw uncertainty's 5-95 % range: a colour ramp that is not flat for this model
+    lo, hi = np.percentile(np.asarray(ev.uncertainty, np.float64), [5.0, 95.0])
     return {"split": split, "n_items": len(items), "dataset": to_dict(ds.config),
-            "metrics": keep}
+            "metrics": keep, "uncertainty_p05_p95": [float(lo), float(hi)]}
 
 
 def _check_section(check: dict[str, Any]) -> str:
@@ -118,7 +122,10 @@ def _check_section(check: dict[str, Any]) -> str:
     return ("\n## Metrics of this file (fp16) on the validation split\n\n"
             f"{check['n_items']} {check['split']} items of the simulated dataset (seed "
             f"{check['dataset'].get('seed')}, configuration in the `.json` beside this card): "
-            f"{rows}. `test/test_shipped_models.py` regenerates the split and checks them.\n")
+            f"{rows}. `test/test_shipped_models.py` regenerates the split and checks them. "
+            "5-95 % range of the raw uncertainty (a colour ramp for "
+            f"`uncertainty_colormap_range`): {check['uncertainty_p05_p95'][0]:.4g} .. "
+            f"{check['uncertainty_p05_p95'][1]:.4g}.\n")
 
 
 def ship(run_dir: str | Path, name: str, out_dir: str | Path = WEIGHTS_DIR,

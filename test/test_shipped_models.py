@@ -56,3 +56,28 @@ def test_shipped_model_reproduces_its_card_metrics():
     assert got["accuracy"] == pytest.approx(check["metrics"]["accuracy"], abs=0.005)
     assert got["miou"] == pytest.approx(check["metrics"]["miou"], abs=0.005)
     assert got["auroc"] == pytest.approx(check["metrics"]["auroc"], abs=0.01)
+
+
+def test_ship_writes_weights_card_and_a_reproducible_check(tmp_path):
+    from cue_core.ship import main as ship_main
+    from cue_core.train import Trainer
+    from train_helpers import tiny_config, tiny_scans
+
+    root = tiny_scans(tmp_path / "data", domain="indoor", n_val=2)
+    Trainer(tiny_config("se", domain="indoor"), tmp_path / "run", data_dir=root,
+            progress=False).run()
+    out = tmp_path / "weights"
+    out.mkdir()
+    assert ship_main([str(tmp_path / "run"), "--name", "tiny_se", "--out", str(out)]) == 0
+    check = json.loads((out / "tiny_se.json").read_text())
+    assert check["n_items"] == 2 and check["split"] == "val" and check["method"] == "se"
+    lo, hi = check["uncertainty_p05_p95"]
+    assert 0.0 <= lo <= hi <= 1.0  # normalised entropy
+    card = (out / "tiny_se.md").read_text()
+    assert f"accuracy {check['metrics']['accuracy']:.4f}" in card
+    # the split regenerated from the stored configuration gives the same numbers
+    scans = list(generate_split(from_dict(DatasetConfig, check["dataset"]), "val"))
+    pipe = SegmentationPipeline(load_checkpoint(out / "tiny_se.pt"))
+    got = evaluate_segmentation(pipe, scans, n_boot=0).metrics
+    assert got["accuracy"] == pytest.approx(check["metrics"]["accuracy"], abs=1e-6)
+    assert got["miou"] == pytest.approx(check["metrics"]["miou"], abs=1e-6)
