@@ -373,6 +373,13 @@ def _figures_features(ev: FeatureEvaluation, out: Path, title: str) -> list[str]
     return [str(p) for p in paths]
 
 
+def _bins_doc(bins: Any) -> dict[str, list[float]]:
+    """The paper reliability diagram's mean bins as JSON lists (for combined plots)."""
+    return {"expected": [float(x) for x in bins.expected],
+            "accuracy": [float(x) for x in bins.accuracy],
+            "counts": [float(x) for x in bins.counts]}
+
+
 def evaluate_checkpoint(
     checkpoint: str | Path, data: str | Path, out: str | Path, *, split: str = "test",
     method: str | None = None, max_scans: int = 0, n_boot: int = 200, seed: int = 0,
@@ -409,7 +416,8 @@ def evaluate_checkpoint(
             raise DataError(f"{data} holds {ds.config.kind}; a segmentation model needs scans")
         pipe = SegmentationPipeline(ck, method=name, device=device)
         ev = evaluate_segmentation(pipe, items, n_boot=n_boot, seed=seed)
-        doc.update(metrics=ev.metrics, per_class_iou=ev.per_class_iou, ci=ev.ci)
+        doc.update(metrics=ev.metrics, per_class_iou=ev.per_class_iou, ci=ev.ci,
+                   paper_bins=_bins_doc(ev.paper.compute().mean_bins))
         if figures:
             doc["figures"] = _figures_segmentation(ev, out, title)
     else:
@@ -419,7 +427,8 @@ def evaluate_checkpoint(
         doc["tau1"] = t1
         fev = evaluate_features(ck, items, name, n_boot=n_boot, seed=seed, device=device,
                                 tau1=t1)
-        doc.update(metrics=fev.metrics, ci=fev.ci)
+        doc.update(metrics=fev.metrics, ci=fev.ci,
+                   paper_bins=_bins_doc(fev.registration.compute().mean_bins))
         if figures:
             doc["figures"] = _figures_features(fev, out, title)
     (out / "results.json").write_text(json.dumps(doc, indent=1, default=float))

@@ -297,7 +297,8 @@ def run_job(cfg: SweepConfig, job: Job) -> dict[str, Any]:
         "val": meta.get("val"), "timing": timing,
         "params": params, "train_seconds": meta.get("train_seconds"), "step": meta.get("step"),
         "evals": {m: {s: {"metrics": d.get("metrics"), "ci": d.get("ci"),
-                          "per_class_iou": d.get("per_class_iou"), "figures": d.get("figures")}
+                          "per_class_iou": d.get("per_class_iou"), "figures": d.get("figures"),
+                          "paper_bins": d.get("paper_bins")}
                       for s, d in by_split.items()} for m, by_split in evals.items()},
     }
     job.result.parent.mkdir(parents=True, exist_ok=True)
