@@ -129,7 +129,7 @@ def _check_section(check: dict[str, Any]) -> str:
 
 
 def ship(run_dir: str | Path, name: str, out_dir: str | Path = WEIGHTS_DIR,
-         data: str | Path | None = None) -> tuple[Path, Path]:
+         data: str | Path | None = None, note: str = "") -> tuple[Path, Path]:
     """Write ``<out_dir>/<name>.pt`` (fp16), ``<name>.md`` and, with a dataset, ``<name>.json``.
 
     Args:
@@ -137,6 +137,7 @@ def ship(run_dir: str | Path, name: str, out_dir: str | Path = WEIGHTS_DIR,
         name: file stem (the names ``cue_core/weights/index.json`` expects).
         out_dir: weights directory.
         data: dataset directory for the check metrics; None = the training's, if it exists.
+        note: a provenance paragraph for the card (e.g. the sweep command that made the run).
     """
     ckpt = load_checkpoint(Path(run_dir) / "model.pt")
     out_dir = Path(out_dir)
@@ -146,6 +147,8 @@ def ship(run_dir: str | Path, name: str, out_dir: str | Path = WEIGHTS_DIR,
         input_fields=ckpt.input_fields, inference=ckpt.inference, meta=ckpt.meta, half=True)
     card = out_dir / f"{name}.md"
     text = model_card(ckpt, name)
+    if note:
+        text += f"\n## Provenance\n\n{note}\n"
     data = data if data is not None else ckpt.meta.get("data")
     if data and (Path(data) / "manifest.json").is_file():
         check = {"name": name, "method": ckpt.method, "domain": ckpt.domain,
@@ -170,9 +173,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data", default=None,
                         help="dataset whose val split scores the shipped file (default: the "
                              "one the checkpoint was trained on, when it still exists)")
+    parser.add_argument("--note", default="",
+                        help="provenance paragraph added to the card (how the run was made)")
     args = parser.parse_args(argv)
     try:
-        weights, card = ship(args.run_dir, args.name, args.out, args.data)
+        weights, card = ship(args.run_dir, args.name, args.out, args.data, args.note)
     except CueError as err:
         print(f"ship: {err}", file=sys.stderr)
         return 1

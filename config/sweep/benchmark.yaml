@@ -16,9 +16,6 @@ datasets:
             n_shifted: 60, scans_per_scene: 3}
   indoor: {domain: indoor, kind: scans, seed: 0, n_train: 240, n_val: 60, n_test: 60,
            n_shifted: 60, scans_per_scene: 3}
-  # the same val / test / shifted scans (they depend on the seed and split only), 24 train scans
-  indoor_small: {domain: indoor, kind: scans, seed: 0, n_train: 24, n_val: 60, n_test: 60,
-                 n_shifted: 60, scans_per_scene: 3}
   # feature pairs: the feature configs' sensors, more test pairs
   indoor_pairs: {domain: indoor, kind: pairs, seed: 0, n_train: 24, n_val: 6, n_test: 12,
                  n_shifted: 12, scans_per_scene: 4, camera: {width: 96, height: 72},
@@ -114,6 +111,43 @@ runs:
     seeds: [0]
     init_from: outdoor_feat_cue
     set: {optim.steps: 0}
+  # longer feature training (the 200-step networks above match 2-3 % of points: too weak)
+  - name: indoor_feat_cue_long
+    config: config/train/indoor_features_cue.yaml
+    dataset: indoor_pairs
+    seeds: [0]
+    set: {optim.steps: 800, optim.gamma: 0.997, val_every: 400}
+    evaluate: [cue, rg]
+  - name: indoor_feat_cue_plus_long_2stage
+    config: config/train/indoor_features_cue_plus.yaml
+    dataset: indoor_pairs
+    seeds: [0]
+    init_from: indoor_feat_cue_long
+    set: {optim.steps: 0}
+  - name: indoor_feat_cue_plus_summed_long_2stage
+    config: config/train/indoor_features_cue_plus_summed.yaml
+    dataset: indoor_pairs
+    seeds: [0]
+    init_from: indoor_feat_cue_long
+    set: {optim.steps: 0}
+  - name: outdoor_feat_cue_long
+    config: config/train/outdoor_features_cue.yaml
+    dataset: outdoor_pairs
+    seeds: [0]
+    set: {optim.steps: 600, optim.gamma: 0.997, val_every: 300}
+    evaluate: [cue, rg]
+  - name: outdoor_feat_cue_plus_long_2stage
+    config: config/train/outdoor_features_cue_plus.yaml
+    dataset: outdoor_pairs
+    seeds: [0]
+    init_from: outdoor_feat_cue_long
+    set: {optim.steps: 0}
+  - name: outdoor_feat_cue_plus_summed_long_2stage
+    config: config/train/outdoor_features_cue_plus_summed.yaml
+    dataset: outdoor_pairs
+    seeds: [0]
+    init_from: outdoor_feat_cue_long
+    set: {optim.steps: 0}
   # ---- segmentation: MC dropout, joint CUE training, the other baselines ----
   - name: outdoor_seg_mcd
     config: config/train/outdoor_segmentation_mcd.yaml
@@ -147,11 +181,6 @@ runs:
     seeds: [0]
     init_from: indoor_seg_se
     set: {optim.steps: 0, optim.head_steps: 200, val_every: 100000}
-  - name: outdoor_seg_cue_joint
-    config: config/train/outdoor_segmentation_cue.yaml
-    dataset: outdoor
-    seeds: [0]
-    set: {optim.steps: 400, val_every: 100000}
   - name: outdoor_seg_au
     config: config/train/outdoor_segmentation_au.yaml
     dataset: outdoor
@@ -230,16 +259,18 @@ runs:
     dataset: indoor
     seeds: [0]
     set: {method.metric_weight: 0.1, optim.steps: 1500, val_every: 100000}
-  # over-confident regime: long training on a small train set (same val / test scans)
-  - name: indoor_seg_se_small_long
-    config: config/train/indoor_segmentation_se.yaml
-    dataset: indoor_small
-    seeds: [0]
-    set: {optim.steps: 3000, val_every: 100000}
-    evaluate: [se, temp_scaling]
-  - name: indoor_seg_cue_plus_2stage_small_long
-    config: config/train/indoor_segmentation_cue_plus.yaml
-    dataset: indoor_small
-    seeds: [0]
-    init_from: indoor_seg_se_small_long
-    set: {method.two_stage: true, optim.steps: 0, optim.head_steps: 200, val_every: 100000}
+  # ---- the shipped files themselves (cue_core/weights), evaluated only ----
+  - {name: shipped_outdoor_se, checkpoint: cue_core/weights/outdoor_se.pt, dataset: outdoor,
+     evaluate: [se, temp_scaling]}
+  - {name: shipped_outdoor_cue, checkpoint: cue_core/weights/outdoor_cue.pt, dataset: outdoor}
+  - {name: shipped_outdoor_cue_plus, checkpoint: cue_core/weights/outdoor_cue_plus.pt,
+     dataset: outdoor}
+  - {name: shipped_outdoor_cue_plus_summed, checkpoint: cue_core/weights/outdoor_cue_plus_summed.pt,
+     dataset: outdoor}
+  - {name: shipped_indoor_se, checkpoint: cue_core/weights/indoor_se.pt, dataset: indoor,
+     evaluate: [se, temp_scaling]}
+  - {name: shipped_indoor_cue, checkpoint: cue_core/weights/indoor_cue.pt, dataset: indoor}
+  - {name: shipped_indoor_cue_plus, checkpoint: cue_core/weights/indoor_cue_plus.pt,
+     dataset: indoor}
+  - {name: shipped_indoor_cue_plus_summed, checkpoint: cue_core/weights/indoor_cue_plus_summed.pt,
+     dataset: indoor}
