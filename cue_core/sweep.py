@@ -74,7 +74,7 @@ SPLITS = ("val", "test", "test_shifted")
 #: Metrics of a segmentation evaluation carried into the summary table.
 SEG_METRICS = ("miou", "accuracy", "paper_ece", "ece_native", "ece", "auroc", "aurc",
                "seconds_per_cloud")
-FEAT_METRICS = ("fmr", "hit_ratio", "paper_ece", "auroc", "aurc")
+FEAT_METRICS = ("fmr", "hit_ratio", "registration_ece", "auroc", "aurc")
 
 
 @dataclass
@@ -517,7 +517,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "plan":
             check_configs(cfg)
             for j in plan_jobs(cfg):
-                print(f"{'done' if j.result.is_file() else 'todo'}  {j.key}  ({j.run.config})")
+                print(f"{'done' if j.result.is_file() else 'todo'}  {j.key}  "
+                      f"({j.run.config or j.run.checkpoint})")
             return 0
         summary = summarize(cfg.out)
         print(summary_markdown(summary))
