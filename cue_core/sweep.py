@@ -394,8 +394,13 @@ def _stats(values: list[float]) -> dict[str, float | int]:
             "n": int(len(v))}
 
 
-def summarize(out: str | Path) -> dict[str, Any]:
-    """Aggregate ``OUT/results/*.json``: per (run, method, split) mean and spread over seeds."""
+def summarize(out: str | Path, order: Sequence[str] = ()) -> dict[str, Any]:
+    """Aggregate ``OUT/results/*.json``: per (run, method, split) mean and spread over seeds.
+
+    Args:
+        out: the sweep's output directory.
+        order: run names in the order the tables list them (others follow, by name).
+    """
     out = Path(out)
     groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     extra: dict[str, dict[str, Any]] = {}
@@ -407,8 +412,10 @@ def summarize(out: str | Path) -> dict[str, Any]:
         for m, by_split in doc["evals"].items():
             for s, d in by_split.items():
                 groups.setdefault((doc["run"], m, s), []).append(d.get("metrics") or {})
+    rank = {name: i for i, name in enumerate(order)}
     rows = []
-    for (run, m, s), mets in sorted(groups.items()):
+    for (run, m, s), mets in sorted(groups.items(),
+                                    key=lambda kv: (rank.get(kv[0][0], len(rank)), kv[0])):
         keys = sorted({k for d in mets for k, v in d.items() if isinstance(v, (int, float))})
         rows.append({"run": run, "method": m, "split": s, "seeds": sorted(extra[run]["seeds"]),
                      "params": extra[run]["params"], "train_s": _stats(extra[run]["train_s"]),
@@ -435,39 +442,49 @@ def _group(run: str) -> str:
 RESHAPED = ("paper_ece", "paper_ece_squared", "paper_ece_sqrt", "paper_ece_one_minus_maxprob")
 
 
+SHIFT_SEG = ("miou", "paper_ece", "auroc", "aurc")
+SHIFT_FEAT = ("fmr", "hit_ratio", "registration_ece", "auroc")
+
+
 def summary_markdown(summary: dict[str, Any]) -> str:
-    """Per (domain, task) and split: mean ± std over seeds of the headline metrics."""
+    """Per (domain, task): one table, test and shifted side by side (mean ± std over seeds)."""
     lines: list[str] = []
     rows_all = summary["rows"]
+    index = {(r["run"], r["method"], r["split"]): r for r in rows_all}
     for group in sorted({_group(r["run"]) for r in rows_all}):
-        for split in SPLITS:
-            rows = [r for r in rows_all if _group(r["run"]) == group and r["split"] == split]
-            if not rows:
+        keys = list(dict.fromkeys((r["run"], r["method"]) for r in rows_all
+                                  if _group(r["run"]) == group))
+        feat = any("fmr" in r["metrics"] for r in rows_all if _group(r["run"]) == group)
+        test_cols = FEAT_METRICS if feat else SEG_METRICS
+        shift_cols = SHIFT_FEAT if feat else SHIFT_SEG
+        lines += [f"### {group}", "",
+                  "| run | scored as | seeds | " + " | ".join(test_cols) + " | "
+                  + " | ".join(f"shifted {c}" for c in shift_cols) + " | params (M) | train (min) |",
+                  "|---|---|---:|" + "---:|" * (len(test_cols) + len(shift_cols) + 2)]
+        for run, method in keys:
+            t, sh = index.get((run, method, "test")), index.get((run, method, "test_shifted"))
+            ref = t or sh
+            if ref is None:
                 continue
-            feat = any("fmr" in r["metrics"] for r in rows)
-            cols = FEAT_METRICS if feat else SEG_METRICS
-            lines += [f"### {group} — {split}", "",
-                      "| run | scored as | seeds | " + " | ".join(cols)
-                      + " | params (M) | train (min) |",
-                      "|---|---|---:|" + "---:|" * (len(cols) + 2)]
-            for r in rows:
-                cells = [_cell(r["metrics"].get(c), 4 if c == "seconds_per_cloud" else 3)
-                         for c in cols]
-                params = f"{r['params'] / 1e6:.2f}" if r.get("params") else ""
-                tmin = r["train_s"]
-                tm = f"{tmin['mean'] / 60:.1f}" if tmin["n"] else ""
-                lines.append(f"| {r['run']} | {r['method']} | {len(r['seeds'])} | "
-                             + " | ".join(cells) + f" | {params} | {tm} |")
-            lines.append("")
-            if not feat:
-                lines += [f"paper-ECE of the same scores reshaped ({group}, {split}):", "",
-                          "| run | scored as | " + " | ".join(RESHAPED) + " |",
-                          "|---|---|" + "---:|" * len(RESHAPED)]
-                for r in rows:
-                    lines.append(f"| {r['run']} | {r['method']} | "
-                                 + " | ".join(_cell(r["metrics"].get(c)) for c in RESHAPED)
+            cells = [_cell(t["metrics"].get(c), 4 if c == "seconds_per_cloud" else 3) if t
+                     else "" for c in test_cols]
+            cells += [_cell(sh["metrics"].get(c)) if sh else "" for c in shift_cols]
+            params = f"{ref['params'] / 1e6:.2f}" if ref.get("params") else ""
+            tm = f"{ref['train_s']['mean'] / 60:.1f}" if ref["train_s"]["n"] else ""
+            lines.append(f"| {run} | {method} | {len(ref['seeds'])} | " + " | ".join(cells)
+                         + f" | {params} | {tm} |")
+        lines.append("")
+        if not feat:
+            lines += [f"paper-ECE of the same scores reshaped ({group}, test):", "",
+                      "| run | scored as | " + " | ".join(RESHAPED) + " |",
+                      "|---|---|" + "---:|" * len(RESHAPED)]
+            for run, method in keys:
+                t = index.get((run, method, "test"))
+                if t is not None:
+                    lines.append(f"| {run} | {method} | "
+                                 + " | ".join(_cell(t["metrics"].get(c)) for c in RESHAPED)
                                  + " |")
-                lines.append("")
+            lines.append("")
     return "\n".join(lines)
 
 
@@ -520,7 +537,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(f"{'done' if j.result.is_file() else 'todo'}  {j.key}  "
                       f"({j.run.config or j.run.checkpoint})")
             return 0
-        summary = summarize(cfg.out)
+        summary = summarize(cfg.out, [r.name for r in cfg.runs])
         print(summary_markdown(summary))
         return 0
     except ConfigError as err:

@@ -88,7 +88,7 @@ def test_sweep_runs_resumes_and_summarizes(tmp_path: Path,
     assert rows[("se", "se", "test")]["metrics"]["miou"]["n"] == 2
     assert rows[("cue_2stage", "cue", "test_shifted")]["metrics"]["miou"]["n"] == 1
     md = (out / "summary.md").read_text()
-    assert "### cue_2stage — test_shifted" in md and "| se | rg | 2 |" in md
+    assert "### cue_2stage" in md and "shifted miou" in md and "| se | rg | 2 |" in md
 
 
 def test_sweep_config_errors(tmp_path: Path) -> None:
