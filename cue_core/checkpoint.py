@@ -14,6 +14,7 @@ seed, validation metrics and training time (the model card is rendered from it).
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -73,12 +74,17 @@ def save_checkpoint(
     path: str | Path, net: Network, *, method: str, domain: str, class_names: list[str],
     class_colors: list[tuple[int, int, int]], input_fields: list[str],
     inference: InferenceState | None = None, meta: dict[str, Any] | None = None,
-    half: bool = False,
+    half: bool = False, base: str | Path | None = None,
 ) -> Path:
     """Write ``net`` and its metadata to ``path`` (``half``: fp16 weights, for shipping).
 
+    ``base``: a checkpoint file in the same directory (e.g. the ``se`` model whose frozen
+    backbone a two-stage CUE model shares). Only the tensors that differ from it are stored,
+    with the base's name and SHA-256; :func:`load_checkpoint` completes them from the base.
+
     Raises:
-        ConfigError: the method does not fit the network (task or heads).
+        ConfigError: the method does not fit the network (task or heads), or ``base`` is not a
+            full checkpoint beside ``path``.
     """
     spec = get_method(method, net.cfg.task)
     if spec.heads != net.cfg.heads:
@@ -87,6 +93,20 @@ def save_checkpoint(
     inference = inference or InferenceState()
     state = {k: (v.half() if half and v.is_floating_point() else v).detach().cpu()
              for k, v in net.state_dict().items()}
+    base_info = None
+    if base is not None:
+        base = Path(base)
+        if base.parent.resolve() != Path(path).parent.resolve():
+            raise ConfigError(f"base {base} must lie in the directory of {path}")
+        ref = torch.load(base, map_location="cpu", weights_only=True)
+        if ref.get("base"):
+            raise ConfigError(f"base {base} is itself a partial checkpoint")
+        same = [k for k, v in state.items() if k in ref["state_dict"]
+                and ref["state_dict"][k].dtype == v.dtype and ref["state_dict"][k].shape == v.shape
+                and torch.equal(ref["state_dict"][k], v)]
+        for k in same:
+            del state[k]
+        base_info = {"file": base.name, "sha256": _sha256(base), "shared": len(same)}
     aux = None
     if inference.aux_head is not None:
         aux = {k: v.detach().cpu() for k, v in inference.aux_head.state_dict().items()}
@@ -104,7 +124,7 @@ def save_checkpoint(
         "domain": domain, "class_names": list(class_names),
         "class_colors": [list(map(int, c)) for c in class_colors],
         "input_fields": list(input_fields), "inference": info, "aux_head": aux,
-        "state_dict": state, "meta": full_meta,
+        "state_dict": state, "meta": full_meta, "base": base_info,
     }
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -112,6 +132,26 @@ def save_checkpoint(
     torch.save(payload, tmp)
     tmp.replace(path)
     return path
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _base_state(path: Path, base: dict[str, Any]) -> dict[str, torch.Tensor]:
+    """The shared tensors of a partial checkpoint, from its base file beside it."""
+    ref = path.parent / str(base.get("file", ""))
+    if not ref.is_file():
+        raise CheckpointError(f"{path} stores only the weights that differ from "
+                              f"{base.get('file')!r}, which must lie beside it (not found)")
+    if _sha256(ref) != base.get("sha256"):
+        raise CheckpointError(f"{path}: its base {ref} is not the file it was made against "
+                              "(SHA-256 differs)")
+    try:
+        payload = torch.load(ref, map_location="cpu", weights_only=True)
+        return dict(payload["state_dict"])
+    except Exception as err:  # noqa: BLE001 - torch raises many types for corrupt files
+        raise CheckpointError(f"base checkpoint {ref} cannot be read: {err}") from err
 
 
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> Checkpoint:
@@ -132,11 +172,14 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> Che
     if payload.get("version") != VERSION:
         raise CheckpointError(f"{path}: checkpoint version {payload.get('version')} is not "
                               f"supported (this cue_core reads version {VERSION})")
+    state = dict(payload.get("state_dict", {}))
+    if payload.get("base"):
+        state = {**_base_state(path, payload["base"]), **state}
     try:
         cfg = from_dict(ModelConfig, payload["model"], "checkpoint.model")
         net = build_network(cfg)
         net.load_state_dict({k: (v.float() if v.is_floating_point() else v)
-                             for k, v in payload["state_dict"].items()})
+                             for k, v in state.items()})
         info = payload["inference"]
         calib = info.get("calibrator")
         inference = InferenceState(

@@ -129,7 +129,7 @@ def _check_section(check: dict[str, Any]) -> str:
 
 
 def ship(run_dir: str | Path, name: str, out_dir: str | Path = WEIGHTS_DIR,
-         data: str | Path | None = None, note: str = "") -> tuple[Path, Path]:
+         data: str | Path | None = None, note: str = "", base: str = "") -> tuple[Path, Path]:
     """Write ``<out_dir>/<name>.pt`` (fp16), ``<name>.md`` and, with a dataset, ``<name>.json``.
 
     Args:
@@ -138,15 +138,21 @@ def ship(run_dir: str | Path, name: str, out_dir: str | Path = WEIGHTS_DIR,
         out_dir: weights directory.
         data: dataset directory for the check metrics; None = the training's, if it exists.
         note: a provenance paragraph for the card (e.g. the sweep command that made the run).
+        base: stem of a shipped file in ``out_dir`` whose identical tensors this one omits
+            (a two-stage model and its frozen ``se`` network).
     """
     ckpt = load_checkpoint(Path(run_dir) / "model.pt")
     out_dir = Path(out_dir)
     weights = save_checkpoint(
         out_dir / f"{name}.pt", ckpt.net, method=ckpt.method, domain=ckpt.domain,
         class_names=ckpt.class_names, class_colors=ckpt.class_colors,
-        input_fields=ckpt.input_fields, inference=ckpt.inference, meta=ckpt.meta, half=True)
+        input_fields=ckpt.input_fields, inference=ckpt.inference, meta=ckpt.meta, half=True,
+        base=out_dir / f"{base}.pt" if base else None)
     card = out_dir / f"{name}.md"
     text = model_card(ckpt, name)
+    if base:
+        text += (f"\n**Partial file**: holds only the tensors that differ from `{base}.pt` (the "
+                 "frozen network it shares); it loads only with that file beside it.\n")
     if note:
         text += f"\n## Provenance\n\n{note}\n"
     data = data if data is not None else ckpt.meta.get("data")
@@ -175,9 +181,12 @@ def main(argv: list[str] | None = None) -> int:
                              "one the checkpoint was trained on, when it still exists)")
     parser.add_argument("--note", default="",
                         help="provenance paragraph added to the card (how the run was made)")
+    parser.add_argument("--base", default="",
+                        help="stem of a shipped file in --out whose identical tensors this one "
+                             "omits (e.g. indoor_se for a two-stage indoor_cue)")
     args = parser.parse_args(argv)
     try:
-        weights, card = ship(args.run_dir, args.name, args.out, args.data, args.note)
+        weights, card = ship(args.run_dir, args.name, args.out, args.data, args.note, args.base)
     except CueError as err:
         print(f"ship: {err}", file=sys.stderr)
         return 1

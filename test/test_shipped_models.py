@@ -81,3 +81,43 @@ def test_ship_writes_weights_card_and_a_reproducible_check(tmp_path):
     got = evaluate_segmentation(pipe, scans, n_boot=0).metrics
     assert got["accuracy"] == pytest.approx(check["metrics"]["accuracy"], abs=1e-6)
     assert got["miou"] == pytest.approx(check["metrics"]["miou"], abs=1e-6)
+
+
+def test_partial_checkpoint_shares_the_frozen_network_of_its_base(tmp_path):
+    import shutil
+
+    import numpy as np
+
+    from cue_core.errors import CheckpointError
+    from cue_core.ship import ship
+    from cue_core.sim.dataset import SimDataset
+    from cue_core.train import Trainer
+    from train_helpers import tiny_config, tiny_scans
+
+    root = tiny_scans(tmp_path / "data", n_val=1)
+    Trainer(tiny_config("se"), tmp_path / "se", data_dir=root, progress=False).run()
+    cue = tiny_config("cue", optim={"steps": 0, "head_steps": 2},
+                      method={"two_stage": True}, init_checkpoint=str(tmp_path / "se/model.pt"))
+    Trainer(cue, tmp_path / "cue", data_dir=root, progress=False).run()
+    out = tmp_path / "w"
+    out.mkdir()
+    ship(tmp_path / "se", "m_se", out)
+    ship(tmp_path / "cue", "m_cue_full", out)
+    ship(tmp_path / "cue", "m_cue", out, base="m_se")
+    assert (out / "m_cue.pt").stat().st_size < 0.2 * (out / "m_cue_full.pt").stat().st_size
+    assert "Partial file" in (out / "m_cue.md").read_text()
+    scan = SimDataset(root, "val")[0]
+    full = SegmentationPipeline(load_checkpoint(out / "m_cue_full.pt")).run(scan.xyz,
+                                                                           scan.intensity)
+    part = SegmentationPipeline(load_checkpoint(out / "m_cue.pt")).run(scan.xyz, scan.intensity)
+    np.testing.assert_array_equal(full.label, part.label)
+    np.testing.assert_array_equal(full.uncertainty, part.uncertainty)
+    # alone, or beside another base, it refuses to load and says why
+    lone = tmp_path / "lone"
+    lone.mkdir()
+    shutil.copy(out / "m_cue.pt", lone)
+    with pytest.raises(CheckpointError, match="must lie beside it"):
+        load_checkpoint(lone / "m_cue.pt")
+    shutil.copy(out / "m_cue_full.pt", lone / "m_se.pt")
+    with pytest.raises(CheckpointError, match="SHA-256"):
+        load_checkpoint(lone / "m_cue.pt")
