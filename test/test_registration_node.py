@@ -270,3 +270,11 @@ def test_network_features_node_and_live_method_switch(rclpy_context, tmp_path) -
         assert node.counts["accepted"] + node.counts["rejected"] == 2
     finally:
         node.destroy_node()
+
+
+def test_network_features_default_to_the_shipped_model_of_the_domain(node) -> None:
+    values = dict(node._values, features="network", method="cue_plus", domain="indoor")
+    ncfg, rcfg = node._configs(values)
+    assert ncfg.checkpoint["cue_plus"].endswith("indoor_features_cue_plus.pt")
+    feats = node._features_for(ncfg, rcfg)  # loads (a partial file beside its base)
+    assert feats is not None

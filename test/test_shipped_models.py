@@ -38,6 +38,9 @@ def test_every_index_entry_loads_with_its_card():
         for method, file in methods.items():
             ck = load_checkpoint(weights_path(file))
             assert ck.domain == domain
+            if method.startswith("features_"):  # geometric features (registration node)
+                assert ck.model.task == "features"
+                method = method.removeprefix("features_")
             assert ck.method == ("se" if method == "temp_scaling" else method)
             card = weights_path(file.replace(".pt", ".md")).read_text()
             assert f"method: `{ck.method}`" in card
