@@ -15,7 +15,7 @@
     max_points: 500000        # larger clouds are dropped (counted in /diagnostics)
     threads: 0                # torch intra-op threads; 0 = torch's default
     publish_rgb: true         # rgb field coloured by uncertainty, for RViz
-    uncertainty_colormap_range: [0.0, 1.0]
+    uncertainty_colormap_range: [0.004, 0.009]  # ~5-95 % of the shipped outdoor CUE / CUE+ variances (cards); se: [0.0, 1.0]
     uncertainty_threshold: 0.5
     input_qos_depth: 1        # keep-last-1 input: the node never builds a backlog
     input_qos_reliability: best_effort
