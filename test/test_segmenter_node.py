@@ -261,13 +261,14 @@ def make_context() -> Any:
 def test_shipped_index_names_every_shipped_method_and_raises_clearly() -> None:
     models = load_index()
     for domain in ("outdoor", "indoor"):
-        assert set(models[domain]) == set(SHIPPED_METHODS)
+        seg = {m for m in models[domain] if not m.startswith("features_")}
+        assert seg == set(SHIPPED_METHODS)
+        assert {m for m in models[domain] if m.startswith("features_")} == {
+            "features_cue", "features_cue_plus", "features_cue_plus_summed"}
         assert models[domain]["temp_scaling"] == models[domain]["se"]
-    missing = [(d, m) for d in models for m in models[d]
-               if not (REPO / "cue_core" / "weights" / models[d][m]).is_file()]
-    for domain, method in missing:  # shipped files not trained yet: a clear error, no crash
-        with pytest.raises(CheckpointError, match="not installed"):
-            shipped_checkpoint(domain, method)
+    for d in models:  # every listed file is shipped
+        for m in models[d]:
+            assert shipped_checkpoint(d, m).is_file(), (d, m)
     with pytest.raises(CheckpointError, match="no model for domain 'outdoor' and method 'au'"):
         shipped_checkpoint("outdoor", "au")
 
