@@ -251,7 +251,7 @@ def _run(cmd: list[str], log: Path, threads: int) -> float:
 
 def run_job(cfg: SweepConfig, job: Job) -> dict[str, Any]:
     """Train (or resume) and evaluate one job; writes and returns its result document."""
-    import torch
+    from cue_core.checkpoint import load_checkpoint
 
     job.dir.mkdir(parents=True, exist_ok=True)
     log = job.dir / "train.log"
@@ -270,10 +270,10 @@ def run_job(cfg: SweepConfig, job: Job) -> dict[str, Any]:
             cmd.append("--resume")
         timing["train_s"] = timing.get("train_s", 0.0) + _run(cmd, log, cfg.threads)
         timing_file.write_text(json.dumps(timing))
-    ck = torch.load(model, map_location="cpu", weights_only=False)
-    meta = ck.get("meta", {})
-    params = int(sum(v.numel() for v in ck["state_dict"].values() if hasattr(v, "numel")))
-    methods = job.run.evaluate or [str(ck.get("method"))]
+    ck = load_checkpoint(model)  # a partial file is completed from its base
+    meta = ck.meta
+    params = int(sum(p.numel() for p in ck.net.parameters()))
+    methods = job.run.evaluate or [ck.method]
     evals: dict[str, dict[str, Any]] = {}
     for m in methods:
         for split in job.run.splits:
