@@ -19,8 +19,8 @@ ROWS = {
             ("seg_aux_error", "aux_error"), ("seg_cue_2stage", "cue"),
             ("seg_cue_plus_2stage", "cue_plus"), ("seg_cue_plus_summed_2stage", "cue_plus_summed"),
             ("seg_cue_plus_joint", "cue_plus"), ("seg_se", "rg")],
-    "feat": [("feat_cue", "cue"), ("feat_cue_plus_2stage", "cue_plus"),
-             ("feat_cue_plus_summed_2stage", "cue_plus_summed"), ("feat_cue", "rg")],
+    "feat": [("feat_cue_long", "cue"), ("feat_cue_plus_long_2stage", "cue_plus"),
+             ("feat_cue_plus_summed_long_2stage", "cue_plus_summed"), ("feat_cue_long", "rg")],
 }
 
 
@@ -54,7 +54,8 @@ def main() -> int:
                     bins = doc.get("paper_bins")
                     if not bins:
                         continue
-                    ece = doc["metrics"].get("paper_ece", float("nan"))
+                    met = doc["metrics"]
+                    ece = met.get("paper_ece", met.get("registration_ece", float("nan")))
                     label = f"{method}{' (joint)' if 'joint' in run else ''}: {ece:.3f}"
                     ax.plot(bins["expected"], bins["accuracy"], marker="o", ms=3, label=label)
                     drawn += 1
