@@ -517,6 +517,8 @@ def build_parser() -> argparse.ArgumentParser:
                             help="jobs at once (default: the file's jobs)")
             sp.add_argument("--threads", type=int, default=None,
                             help="torch threads per job (default: the file's threads)")
+            sp.add_argument("--order", choices=["seed", "run"], default=None,
+                            help="job order (default: the file's order)")
     return p
 
 
@@ -529,6 +531,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "run":
             cfg.jobs = args.jobs or cfg.jobs
             cfg.threads = args.threads or cfg.threads
+            cfg.order = args.order or cfg.order
             cfg.validate()
             return 1 if run_sweep(cfg, args.only) else 0
         if args.command == "plan":
