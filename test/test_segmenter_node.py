@@ -597,7 +597,14 @@ def test_invalid_startup_parameters_exit_non_zero_with_the_reason(tmp_path, ros_
     """Start-up overrides go through the same validation (callback registered first)."""
     model_dir = make_model_dir(tmp_path / "models", ("cue",))
     bad_method = write_params(tmp_path / "a.yaml", method="bogus", model_dir=str(model_dir))
-    no_model = write_params(tmp_path / "c.yaml", method="cue_plus", domain="indoor")
+    # an index naming a file that is not there (every shipped index entry now exists)
+    empty = tmp_path / "empty_models"
+    empty.mkdir()
+    (empty / "index.json").write_text(json.dumps({
+        "format": "cue_weights_index", "version": 1,
+        "models": {"indoor": {"cue_plus": "indoor_cue_plus.pt"}}}))
+    no_model = write_params(tmp_path / "c.yaml", method="cue_plus", domain="indoor",
+                            model_dir=str(empty))
     runs = {}
     for name, path in (("method", bad_method), ("model", no_model)):
         runs[name] = ros_helpers.running_process(
