@@ -559,7 +559,11 @@ def test_publish_plays_the_clouds_with_clock(tmp_path, ros_env) -> None:
         cmd = [sys.executable, "-m", "cue_ros.bag_eval", str(bag), "--publish", "--rate", "2",
                "--no-progress"]
         with ros_helpers.running_process(cmd, ros_env) as proc:
-            got = ros_helpers.spin_until(executor, lambda: len(clouds) >= 3, timeout=30)
+            last = 1_700_000_000_000_000_000 + 2 * 100_000_000
+            # the last /clock sample may arrive after the last cloud (a loaded CPU): wait for both
+            got = ros_helpers.spin_until(
+                executor, lambda: len(clouds) >= 3 and bool(clocks) and max(clocks) >= last,
+                timeout=30)
             proc.wait(timeout=30)
         assert got, proc.output
         assert proc.returncode == 0 and "published 3 clouds" in proc.output
