@@ -2,8 +2,8 @@
 # and outdoor (LiDAR) segmentation, and the CUE family on geometric features.
 #   python -m cue_core.sweep run --config config/sweep/benchmark.yaml       # resumable
 #   python -m cue_core.sweep table --config config/sweep/benchmark.yaml     # OUT/summary.md
-# Cut to fit this session's CPU time (outdoor steps cost ~2.5x indoor ones): outdoor mcd, cue and
-# cue_plus_summed with 1 seed (3 for cue_plus and se), no outdoor dul / rul / all-anchor rows.
+# The full plan. The 2026-12-13 session ran part of it (docs/results.md gives the seeds of every
+# row); `python -m cue_core.sweep run` continues where it stopped (finished jobs are skipped).
 # Sized for a 2-core CPU (two single-thread jobs at once): outdoor 400 steps (~7 min),
 # indoor 1500 steps (~8 min), head stages 200 steps. "_2stage" rows train only the variance
 # heads (or the aux_error probe) on the frozen se network of the same seed, so they share its
@@ -51,13 +51,13 @@ runs:
   - name: outdoor_seg_cue_plus_summed_2stage
     config: config/train/outdoor_segmentation_cue_plus_summed.yaml
     dataset: outdoor
-    seeds: [0]
+    seeds: [0, 1, 2]
     init_from: outdoor_seg_se
     set: {method.two_stage: true, optim.steps: 0, optim.head_steps: 200, val_every: 100000}
   - name: outdoor_seg_cue_2stage
     config: config/train/outdoor_segmentation_cue.yaml
     dataset: outdoor
-    seeds: [0]
+    seeds: [0, 1, 2]
     init_from: outdoor_seg_se
     set: {method.two_stage: true, optim.steps: 0, optim.head_steps: 200, val_every: 100000}
   - name: indoor_seg_cue_plus_2stage
@@ -154,7 +154,7 @@ runs:
   - name: outdoor_seg_mcd
     config: config/train/outdoor_segmentation_mcd.yaml
     dataset: outdoor
-    seeds: [0]
+    seeds: [0, 1, 2]
     set: {optim.steps: 400, val_every: 100000, method.mc_passes: 16}
   - name: indoor_seg_mcd
     config: config/train/indoor_segmentation_mcd.yaml
@@ -193,6 +193,16 @@ runs:
     dataset: indoor
     seeds: [0]
     set: {optim.steps: 1500, val_every: 100000}
+  - name: outdoor_seg_dul
+    config: config/train/outdoor_segmentation_dul.yaml
+    dataset: outdoor
+    seeds: [0]
+    set: {optim.steps: 400, val_every: 100000}
+  - name: outdoor_seg_rul
+    config: config/train/outdoor_segmentation_rul.yaml
+    dataset: outdoor
+    seeds: [0]
+    set: {optim.steps: 400, val_every: 100000}
   - name: indoor_seg_dul
     config: config/train/indoor_segmentation_dul.yaml
     dataset: indoor
@@ -232,6 +242,13 @@ runs:
     init_from: indoor_seg_se
     set: {model.rank: 3, method.two_stage: true, optim.steps: 0, optim.head_steps: 200,
           val_every: 100000}
+  - name: outdoor_seg_cue_2stage_all_anchors
+    config: config/train/outdoor_segmentation_cue.yaml
+    dataset: outdoor
+    seeds: [0]
+    init_from: outdoor_seg_se
+    set: {method.ces_boundary_only: false, method.two_stage: true, optim.steps: 0,
+          optim.head_steps: 200, val_every: 100000}
   - name: indoor_seg_cue_2stage_all_anchors
     config: config/train/indoor_segmentation_cue.yaml
     dataset: indoor
