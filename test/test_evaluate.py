@@ -19,12 +19,7 @@ from cue_core.voxel import voxelize
 from train_helpers import tiny_config, tiny_pairs, tiny_scans
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

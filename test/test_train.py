@@ -32,12 +32,7 @@ from train_helpers import tiny_config, tiny_scans
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config" / "train"
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
