@@ -15,7 +15,7 @@ from cue_core.errors import ConfigError, DataError
 from cue_core.sim import (
     FACTOR_NAMES, DatasetConfig, DepthCameraConfig, FactorConfig, LabelNoiseConfig, LidarConfig,
     MeshBuilder, PairConfig, Scan, SimDataset, camera_poses, ensure_dataset, lidar_poses,
-    make_pairs, make_scene, scan_depth, scan_lidar, sequence, simulate_scan,
+    make_pairs, make_scene, SceneConfig, scan_depth, scan_lidar, sequence, simulate_scan,
 )
 from cue_core.sim.dataset import generate_split, split_scenes
 from cue_core.sim.trajectory import camera_pose
@@ -261,6 +261,32 @@ def test_config_validation() -> None:
         from_dict(DatasetConfig, {"n_trian": 3})
     with pytest.raises(ConfigError):
         make_scene("space", 0)
+
+
+@pytest.mark.parametrize("domain", ["indoor", "outdoor"])
+def test_appearance_changes_only_the_reflectivities(domain: str) -> None:
+    amb, dis = (make_scene(domain, 5, SceneConfig(appearance=a)) for a in ("ambiguous", "distinct"))
+    for name in ("vertices", "triangles", "tri_label", "tri_instance", "instance_label"):
+        assert np.array_equal(getattr(amb, name), getattr(dis, name)), name
+    assert not np.allclose(amb.reflectivity, dis.reflectivity)
+
+    def separability(scene) -> float:
+        """Spread of the class means over the mean spread within a class."""
+        lab, refl = scene.instance_label[1:], scene.reflectivity[1:]
+        groups = [refl[lab == c] for c in np.unique(lab) if c != IGNORE_LABEL]
+        within = np.mean([g.std() for g in groups if len(g) > 1])
+        return float(np.std([g.mean() for g in groups]) / within)
+
+    # distinct: the classes' reflectivities separate far better than the overlapping ones
+    assert separability(dis) > 2.0 * separability(amb)
+    if domain == "indoor":  # walls are matte paint, windows glass
+        names = LABEL_SETS["indoor"].names
+        lab = dis.instance_label
+        assert np.all((dis.reflectivity[lab == names.index("wall")] >= 0.70)
+                      & (dis.reflectivity[lab == names.index("wall")] <= 0.80))
+        assert np.all(dis.reflectivity[lab == names.index("window")] <= 0.12)
+    with pytest.raises(ConfigError, match="appearance"):
+        from_dict(SceneConfig, {"appearance": "bright"})
 
 
 def test_splits_are_disjoint_and_shifted_uses_other_sensor() -> None:

@@ -117,8 +117,15 @@ class SceneConfig:
     furniture_density: float = 1.0  # multiplies the number of furniture pieces / street objects
     clutter: float = 1.0  # multiplies small clutter objects (indoor: ignore-labelled props)
     street_length: float = 140.0  # m (outdoor)
+    # per-class reflectivity (LiDAR intensity / IR amplitude): "ambiguous" = overlapping ranges
+    # (most indoor classes one wide range); "distinct" = each class its material's own, narrower
+    # range. Same geometry either way (the same random draws).
+    appearance: Literal["ambiguous", "distinct"] = "ambiguous"
 
     def validate(self) -> None:
+        if self.appearance not in ("ambiguous", "distinct"):
+            raise ConfigError(f"scene.appearance must be 'ambiguous' or 'distinct', "
+                              f"got {self.appearance!r}")
         check_range("scene.furniture_density", self.furniture_density, 0.1, 5.0)
         check_range("scene.clutter", self.clutter, 0.0, 5.0)
         check_range("scene.street_length", self.street_length, 40.0, 1000.0)

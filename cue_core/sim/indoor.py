@@ -22,6 +22,18 @@ __all__ = ["make_room"]
 
 C = {name: i for i, name in enumerate(INDOOR.names)}
 
+# IR reflectivity range per class for ``SceneConfig.appearance == "distinct"``: typical materials
+# at ~850 nm (matte paint, wood, fabric, glass, white appliances and ceramics), neighbours still
+# overlapping. "ambiguous" (the default) draws most classes from one wide range instead.
+_DISTINCT_REFL = {
+    "wall": (0.70, 0.80), "floor": (0.25, 0.45), "cabinet": (0.45, 0.55), "bed": (0.80, 0.90),
+    "chair": (0.15, 0.30), "sofa": (0.35, 0.45), "table": (0.55, 0.65), "door": (0.25, 0.35),
+    "window": (0.03, 0.12), "bookshelf": (0.38, 0.48), "picture": (0.50, 0.70),
+    "counter": (0.62, 0.72), "desk": (0.42, 0.52), "curtain": (0.55, 0.65),
+    "refrigerator": (0.85, 0.95), "shower curtain": (0.75, 0.85), "toilet": (0.90, 1.00),
+    "sink": (0.85, 0.95), "bathtub": (0.88, 0.98), "otherfurniture": (0.20, 0.40),
+}
+
 
 class _Room:
     """Placement state: the builder, the room size, and object footprints for the camera."""
@@ -41,9 +53,14 @@ class _Room:
     def u(self, lo: float, hi: float) -> float:
         return float(self.rng.uniform(min(lo, hi), max(lo, hi)))
 
-    def inst(self, name: str, refl: float | None = None) -> int:
+    def inst(self, name: str, refl: tuple[float, float] = (0.2, 0.8)) -> int:
+        """Open an instance of class ``name``; its IR reflectivity is drawn uniformly from
+        ``refl`` (``appearance="ambiguous"``) or from the class's own range (``"distinct"``);
+        one draw either way, so both appearances give the same geometry."""
         label = C[name] if name in C else IGNORE_LABEL
-        return self.b.new_instance(label, refl if refl is not None else self.u(0.2, 0.8))
+        if self.cfg.appearance == "distinct":
+            refl = _DISTINCT_REFL.get(name, refl)
+        return self.b.new_instance(label, self.u(*refl))
 
     def note(self, name: str, centre: Any, radius: float) -> None:
         c = np.asarray(centre, dtype=np.float64)
@@ -152,7 +169,7 @@ def _bookshelf(r: _Room, o: np.ndarray, yaw: float, w: float, d: float, h: float
 
 
 def _fridge(r: _Room, o: np.ndarray, yaw: float, w: float, d: float, h: float) -> None:
-    inst = r.inst("refrigerator", r.u(0.5, 0.9))
+    inst = r.inst("refrigerator", (0.5, 0.9))
     r.b.box(o + [0, 0, h / 2], (w, d, h), inst, yaw, bottom=False)
     split = h * r.u(0.55, 0.7)
     r.b.box(_local(o, yaw, 0, d / 2 + 0.01, split / 2), (w - 0.01, 0.02, split - 0.01), inst, yaw)
@@ -184,7 +201,7 @@ def _counter(r: _Room, o: np.ndarray, yaw: float, w: float, d: float) -> None:
         r.b.box(_local(o, yaw, 0, -d / 2 + 0.01, h + bh / 2), (w, 0.02, bh), inst, yaw)
     r.note("counter", o + [0, 0, h], max(w, d) / 2)
     if r.rng.random() < 0.6 and w > 1.0:
-        sink = r.inst("sink", r.u(0.5, 0.9))
+        sink = r.inst("sink", (0.5, 0.9))
         sx = r.u(-w / 2 + 0.4, w / 2 - 0.4)
         _basin(r, _local(o, yaw, sx, 0.05, 0), yaw, r.u(0.4, 0.6), r.u(0.35, 0.45), h, sink)
         r.note("sink", _local(o, yaw, sx, 0.05, h), 0.3)
@@ -231,7 +248,7 @@ def _sofa(r: _Room, o: np.ndarray, yaw: float, w: float, d: float) -> None:
 
 
 def _toilet(r: _Room, o: np.ndarray, yaw: float) -> None:
-    inst = r.inst("toilet", r.u(0.6, 0.9))
+    inst = r.inst("toilet", (0.6, 0.9))
     r.b.box(_local(o, yaw, 0, 0.1, 0.4 + 0.18), (0.42, 0.18, 0.36), inst, yaw)
     r.b.cylinder(_local(o, yaw, 0, 0.42, 0), r.u(0.16, 0.2), 0.4, inst, segments=10)
     r.b.cylinder(_local(o, yaw, 0, 0.45, 0.4), 0.21, 0.03, inst, segments=10)
@@ -245,15 +262,15 @@ def _vanity(r: _Room, o: np.ndarray, yaw: float) -> None:
         top = 0.8
     else:  # pedestal sink
         top = r.u(0.8, 0.88)
-        ped = r.inst("sink", r.u(0.6, 0.9))
+        ped = r.inst("sink", (0.6, 0.9))
         r.b.cylinder(_local(o, yaw, 0, 0.1, 0), 0.08, top - 0.15, ped, segments=8)
-    inst = r.inst("sink", r.u(0.6, 0.9))
+    inst = r.inst("sink", (0.6, 0.9))
     _basin(r, _local(o, yaw, 0, 0.23, 0), yaw, w * 0.9, 0.4, top + 0.02, inst)
     r.note("sink", _local(o, yaw, 0, 0.23, top), 0.35)
 
 
 def _bathtub(r: _Room, o: np.ndarray, yaw: float, length: float) -> None:
-    inst = r.inst("bathtub", r.u(0.6, 0.9))
+    inst = r.inst("bathtub", (0.6, 0.9))
     w, h, t = r.u(0.7, 0.8), r.u(0.5, 0.6), 0.06
     c = _local(o, yaw, 0, w / 2, 0)
     for sx in (-1, 1):
@@ -367,7 +384,7 @@ def _doors(r: _Room, a: np.ndarray, b: np.ndarray, yaw: float) -> list[tuple[flo
         if any(not (s + dw < lo or s > hi) for lo, hi in busy):
             continue
         busy.append((s - 0.15, s + dw + 0.15))
-        inst = r.inst("door", r.u(0.3, 0.7))
+        inst = r.inst("door", (0.3, 0.7))
         c = a + ux * (s + dw / 2) + n * 0.025
         r.b.box(c + [0, 0, 1.02], (dw, 0.04, 2.04), inst, yaw)
         r.b.box(c + ux * (dw / 2 - 0.1) + n * 0.04 + [0, 0, 1.0], (0.12, 0.03, 0.03), inst, yaw)
@@ -395,7 +412,7 @@ def _wall_decor(r: _Room, a: np.ndarray, b: np.ndarray, yaw: float,
         if not free(s - 0.1, s + ww + 0.1, busy):
             continue
         z0, z1 = r.u(0.8, 1.0), min(r.h - 0.25, r.u(1.9, 2.3))
-        inst = r.inst("window", r.u(0.05, 0.3))
+        inst = r.inst("window", (0.05, 0.3))
         c = a + ux * (s + ww / 2) + n * 0.01
         r.b.box(c + [0, 0, (z0 + z1) / 2], (ww, 0.02, z1 - z0), inst, yaw)
         for dz in (z0, z1):  # frame
@@ -421,7 +438,7 @@ def _wall_decor(r: _Room, a: np.ndarray, b: np.ndarray, yaw: float,
         if not free(s, s + pw, busy):
             continue
         busy.append((s, s + pw))
-        inst = r.inst("picture", r.u(0.2, 0.8))
+        inst = r.inst("picture", (0.2, 0.8))
         c = a + ux * (s + pw / 2) + n * 0.015
         r.b.box(c + [0, 0, r.u(1.3, 1.9)], (pw, 0.03, ph), inst, yaw)
         r.note("picture", c + [0, 0, 1.5], pw / 2)
@@ -457,7 +474,7 @@ def make_room(rng: np.random.Generator, cfg: SceneConfig) -> Scene:
     """
     r = _Room(rng, cfg)
     w, d, h = r.w, r.d, r.h
-    floor = r.inst("floor", r.u(0.2, 0.6))
+    floor = r.inst("floor", (0.2, 0.6))
     r.b.box((w / 2, d / 2, -0.05), (w + 0.4, d + 0.4, 0.1), floor)
     ceil = r.b.new_instance(IGNORE_LABEL, 0.5)
     r.b.box((w / 2, d / 2, h + 0.05), (w + 0.4, d + 0.4, 0.1), ceil)
@@ -467,12 +484,12 @@ def make_room(rng: np.random.Generator, cfg: SceneConfig) -> Scene:
         a, b = corners[k], corners[(k + 1) % 4]
         ux = (b - a) / np.linalg.norm(b - a)
         yaw = float(np.arctan2(ux[1], ux[0]))
-        inst = r.inst("wall", r.u(0.3, 0.7))
+        inst = r.inst("wall", (0.3, 0.7))
         mid = (a + b) / 2 - np.array([-ux[1], ux[0], 0]) * 0.05
         r.b.box(mid + [0, 0, h / 2], (np.linalg.norm(b - a) + 0.2, 0.1, h + 0.1), inst, yaw)
         walls.append((a, b, yaw))
     if r.shifted and rng.random() < 0.6:  # a column / wall stub (L-shaped room)
-        inst = r.inst("wall", r.u(0.3, 0.7))
+        inst = r.inst("wall", (0.3, 0.7))
         c = np.array([r.u(1.5, w - 1.5), r.u(1.5, d - 1.5), h / 2])
         r.b.box(c, (r.u(0.3, 1.5), r.u(0.3, 0.6), h), inst, r.u(0, np.pi))
         r.footprints.append((c[:2], 0.8))

@@ -32,6 +32,18 @@ _REFL = {
     "other-vehicle": (0.4, 0.2), "bicycle": (0.3, 0.15), "motorcycle": (0.35, 0.15),
     "person": (0.3, 0.1), "bicyclist": (0.3, 0.1), "motorcyclist": (0.3, 0.1),
 }
+# For ``SceneConfig.appearance == "distinct"``: typical 905 nm remissions per class (dark asphalt,
+# lighter paved parking, concrete, gravel, grass and leaves bright in the near infrared,
+# retro-reflective signs), narrower spreads; the incidence and range falloff still mix them.
+_DISTINCT_REFL = {
+    "road": (0.10, 0.03), "parking": (0.28, 0.04), "sidewalk": (0.45, 0.04),
+    "other-ground": (0.36, 0.04), "building": (0.55, 0.06), "fence": (0.40, 0.05),
+    "vegetation": (0.80, 0.05), "trunk": (0.30, 0.04), "terrain": (0.68, 0.04),
+    "pole": (0.50, 0.05), "traffic-sign": (0.95, 0.03), "car": (0.22, 0.05),
+    "truck": (0.60, 0.05), "other-vehicle": (0.42, 0.05), "bicycle": (0.35, 0.05),
+    "motorcycle": (0.15, 0.04), "person": (0.65, 0.05), "bicyclist": (0.75, 0.04),
+    "motorcyclist": (0.55, 0.04),
+}
 
 
 class _Street:
@@ -46,7 +58,7 @@ class _Street:
         return float(self.rng.uniform(min(lo, hi), max(lo, hi)))
 
     def inst(self, name: str) -> int:
-        m, s = _REFL[name]
+        m, s = (_DISTINCT_REFL if self.cfg.appearance == "distinct" else _REFL)[name]
         return self.b.new_instance(C[name], float(np.clip(self.rng.normal(m, s), 0.02, 1.0)))
 
     def count(self, mean_per_100m: float) -> int:

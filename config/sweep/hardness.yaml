@@ -1,0 +1,30 @@
+# Simulator hardness (docs/simulator.md, "Hardness"): a plain softmax network (method se, the
+# small backbone, the benchmark's steps) on the benchmark's datasets drawn with per-class
+# reflectivities (`scene.appearance: distinct`) instead of the overlapping ones
+# (`ambiguous`, config/sweep/benchmark.yaml). Same seeds, so the same scenes and sensor poses:
+# only the intensity / IR channel differs.
+#   python -m cue_core.sweep run --config config/sweep/hardness.yaml
+#   python -m cue_core.sweep table --config config/sweep/hardness.yaml
+out: runs/hardness
+threads: 1
+jobs: 1
+n_boot: 0
+order: seed
+datasets:
+  outdoor_distinct: {domain: outdoor, kind: scans, seed: 0, n_train: 160, n_val: 60, n_test: 60,
+                     n_shifted: 60, scans_per_scene: 3, scene: {appearance: distinct}}
+  indoor_distinct: {domain: indoor, kind: scans, seed: 0, n_train: 240, n_val: 60, n_test: 60,
+                    n_shifted: 60, scans_per_scene: 3, scene: {appearance: distinct}}
+runs:
+  - name: outdoor_distinct_seg_se
+    config: config/train/outdoor_segmentation_se.yaml
+    dataset: outdoor_distinct
+    seeds: [0]
+    set: {optim.steps: 400, val_every: 100000}
+    evaluate: [se]
+  - name: indoor_distinct_seg_se
+    config: config/train/indoor_segmentation_se.yaml
+    dataset: indoor_distinct
+    seeds: [0]
+    set: {optim.steps: 1500, val_every: 100000}
+    evaluate: [se]
