@@ -326,6 +326,36 @@ def test_make_dataset_cli_and_lazy_dataset(tmp_path) -> None:
         SimDataset(tmp_path / "nothing", "train")
 
 
+def test_format_1_manifest_reads_as_ambiguous_and_is_reused(tmp_path) -> None:
+    from cue_core.sim.make_dataset import main
+
+    out = tmp_path / "ds"
+    assert main(["--domain", "outdoor", "--n", "1", "--n-val", "0", "--n-test", "0",
+                 "--n-shifted", "0", "--appearance", "ambiguous", "--out", str(out),
+                 "--no-progress"]) == 0
+    path = out / "manifest.json"
+    manifest = json.loads(path.read_text())
+    assert manifest["format"] == 2 and manifest["config"]["scene"]["appearance"] == "ambiguous"
+    # what an earlier version wrote: format 1, no appearance field
+    del manifest["config"]["scene"]["appearance"]
+    manifest["format"] = 1
+    path.write_text(json.dumps(manifest))
+    ds = SimDataset(out, "train")
+    assert ds.config.scene.appearance == "ambiguous"
+    mtime = (out / "train" / "000000.npz").stat().st_mtime_ns
+    assert ensure_dataset(ds.config, out)["format"] == 1  # reused, nothing rewritten
+    assert (out / "train" / "000000.npz").stat().st_mtime_ns == mtime
+    distinct = replace(ds.config, scene=SceneConfig(appearance="distinct"))
+    assert DatasetConfig().scene.appearance == "distinct"  # the default now
+    regenerated = ensure_dataset(distinct, out)
+    assert regenerated["format"] == 2
+    assert regenerated["config"]["scene"]["appearance"] == "distinct"
+    manifest["format"] = 99
+    path.write_text(json.dumps(manifest))
+    with pytest.raises(DataError, match="format"):
+        SimDataset(out, "train")
+
+
 def test_pairs_dataset_round_trip(tmp_path) -> None:
     from cue_core.sim.dataset import generate_dataset
 

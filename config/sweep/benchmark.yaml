@@ -13,20 +13,23 @@ threads: 1
 jobs: 2
 n_boot: 0            # spread over seeds instead (a 1.5M-point bootstrap costs ~100 s per evaluation here)
 order: seed
+# Every dataset pins the reflectivities it was generated with (manifest format 1, before the
+# simulator's default became `distinct`; see docs/simulator.md, "Hardness").
 datasets:
   outdoor: {domain: outdoor, kind: scans, seed: 0, n_train: 160, n_val: 60, n_test: 60,
-            n_shifted: 60, scans_per_scene: 3}
+            n_shifted: 60, scans_per_scene: 3, scene: {appearance: ambiguous}}
   indoor: {domain: indoor, kind: scans, seed: 0, n_train: 240, n_val: 60, n_test: 60,
-           n_shifted: 60, scans_per_scene: 3}
+           n_shifted: 60, scans_per_scene: 3, scene: {appearance: ambiguous}}
   # feature pairs: the feature configs' sensors, more test pairs
   indoor_pairs: {domain: indoor, kind: pairs, seed: 0, n_train: 24, n_val: 6, n_test: 12,
-                 n_shifted: 12, scans_per_scene: 4, camera: {width: 96, height: 72},
+                 n_shifted: 12, scans_per_scene: 4, scene: {appearance: ambiguous},
+                 camera: {width: 96, height: 72},
                  pairs: {fragment_views: 3, fragments_per_scene: 5},
                  shifted_camera: {width: 106, height: 60, hfov_deg: 86.0, noise_scale: 3.0,
                                   dropout: 0.06, edge_dropout: 0.5, flying_pixels: 0.5,
                                   height_range: [0.9, 1.9]}}
   outdoor_pairs: {domain: outdoor, kind: pairs, seed: 0, n_train: 24, n_val: 6, n_test: 12,
-                  n_shifted: 12, scans_per_scene: 4}
+                  n_shifted: 12, scans_per_scene: 4, scene: {appearance: ambiguous}}
 runs:
   # ---- segmentation: se (serves se, temp_scaling, rg) ----
   - name: outdoor_seg_se

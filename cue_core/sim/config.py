@@ -117,10 +117,11 @@ class SceneConfig:
     furniture_density: float = 1.0  # multiplies the number of furniture pieces / street objects
     clutter: float = 1.0  # multiplies small clutter objects (indoor: ignore-labelled props)
     street_length: float = 140.0  # m (outdoor)
-    # per-class reflectivity (LiDAR intensity / IR amplitude): "ambiguous" = overlapping ranges
-    # (most indoor classes one wide range); "distinct" = each class its material's own, narrower
-    # range. Same geometry either way (the same random draws).
-    appearance: Literal["ambiguous", "distinct"] = "ambiguous"
+    # per-class reflectivity (LiDAR intensity / IR amplitude): "distinct" = each class its
+    # material's own, narrower range; "ambiguous" = overlapping ranges (most indoor classes one
+    # wide range; the only kind before manifest format 2, used by the benchmark of
+    # docs/results.md and the shipped models). Same geometry either way (the same random draws).
+    appearance: Literal["ambiguous", "distinct"] = "distinct"
 
     def validate(self) -> None:
         if self.appearance not in ("ambiguous", "distinct"):

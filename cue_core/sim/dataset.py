@@ -23,7 +23,7 @@ import numpy as np
 
 from cue_core.config import from_dict, to_dict
 from cue_core.data.classes import label_set
-from cue_core.errors import DataError
+from cue_core.errors import CueError, DataError
 from cue_core.sim.config import DatasetConfig, SceneConfig
 from cue_core.sim.scene import make_scene
 from cue_core.sim.sensors import Scan
@@ -31,11 +31,14 @@ from cue_core.sim.trajectory import (
     ScanPair, camera_poses, lidar_poses, make_pairs, simulate_scan,
 )
 
-__all__ = ["SPLITS", "generate_dataset", "ensure_dataset", "SimDataset", "split_scenes",
-           "generate_split", "load_pair", "save_pair"]
+__all__ = ["SPLITS", "generate_dataset", "ensure_dataset", "manifest_config", "SimDataset",
+           "split_scenes", "generate_split", "load_pair", "save_pair"]
 
 SPLITS = ("train", "val", "test", "test_shifted")
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: Manifest formats this version reads. Format 1 predates ``SceneConfig.appearance``: its data
+#: were drawn with the then only reflectivities, ``"ambiguous"``.
+READABLE_FORMATS = (1, 2)
 
 
 def _scene_seed(seed: int, split: str, index: int) -> int:
@@ -151,14 +154,29 @@ def generate_dataset(cfg: DatasetConfig, out: str | Path,
     return manifest
 
 
+def manifest_config(manifest: dict[str, Any]) -> DatasetConfig:
+    """The :class:`DatasetConfig` a manifest was generated with (older formats migrated)."""
+    fmt = manifest.get("format")
+    if fmt not in READABLE_FORMATS:
+        raise DataError(f"dataset manifest format {fmt!r} is not one of {READABLE_FORMATS}; "
+                        "regenerate it with this version")
+    doc = json.loads(json.dumps(manifest["config"]))
+    if fmt == 1:
+        doc.setdefault("scene", {}).setdefault("appearance", "ambiguous")
+    return from_dict(DatasetConfig, doc)
+
+
 def ensure_dataset(cfg: DatasetConfig, out: str | Path,
                    progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """The cached dataset at ``out`` if its manifest has the same config, else generate it."""
     path = Path(out) / "manifest.json"
     if path.is_file():
         manifest = json.loads(path.read_text())
-        if manifest.get("config") == json.loads(json.dumps(to_dict(cfg))) and \
-                manifest.get("format") == FORMAT_VERSION:
+        try:
+            same = to_dict(manifest_config(manifest)) == to_dict(cfg)
+        except (CueError, KeyError, TypeError):
+            same = False  # unreadable or foreign manifest: generate afresh
+        if same:
             return manifest
     return generate_dataset(cfg, out, progress)
 
@@ -180,7 +198,7 @@ class SimDataset:
             self.manifest = json.loads(path.read_text())
         except (OSError, ValueError) as err:
             raise DataError(f"no simulated dataset at {self.root}: {err}") from err
-        self.config = from_dict(DatasetConfig, self.manifest["config"])
+        self.config = manifest_config(self.manifest)
         self.split = split
         self.files = list(self.manifest["splits"][split]["files"])
         self.labels = label_set(self.config.domain)

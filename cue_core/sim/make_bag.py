@@ -45,6 +45,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stamp of the first scan, seconds since the epoch (default: 1.7e9)")
     p.add_argument("--label-noise", type=float, default=0.0,
                    help="fraction of near-boundary labels flipped (default: 0)")
+    p.add_argument("--appearance", choices=["distinct", "ambiguous"], default="distinct",
+                   help="per-class reflectivities (intensity): distinct = each class its "
+                        "material's range; ambiguous = overlapping, what the shipped models were "
+                        "trained on (default: distinct)")
     return p
 
 
@@ -66,7 +70,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         t0 = time.perf_counter()
         sensor = LidarConfig() if args.domain == "outdoor" else DepthCameraConfig()
         rate = args.rate or (10.0 if args.domain == "outdoor" else 15.0)
-        scene = make_scene(args.domain, args.seed, SceneConfig())
+        scene = make_scene(args.domain, args.seed, SceneConfig(appearance=args.appearance))
         noise = LabelNoiseConfig(fraction=args.label_noise)
         noise.validate()
         scans = sequence(scene, sensor, args.scans, rate, np.random.default_rng(args.seed),

@@ -48,6 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--label-noise", type=float, default=None,
                    help="fraction of near-boundary labels flipped to the neighbouring class "
                         "(default: 0)")
+    p.add_argument("--appearance", choices=["distinct", "ambiguous"], default=None,
+                   help="per-class reflectivities (LiDAR intensity / IR amplitude): distinct = "
+                        "each class its material's range; ambiguous = overlapping ranges, the "
+                        "benchmark's and the shipped models' data (default: distinct)")
     p.add_argument("--config", default=None,
                    help="YAML with DatasetConfig fields (sensors, scenes, factors); the options "
                         "above override it")
@@ -72,6 +76,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                       n_val=args.n_val, n_test=args.n_test, n_shifted=args.n_shifted)
         if args.scans_per_scene is not None:
             cfg = replace(cfg, scans_per_scene=args.scans_per_scene)
+        if args.appearance is not None:
+            cfg = replace(cfg, scene=replace(cfg.scene, appearance=args.appearance))
         if args.label_noise is not None:
             cfg = replace(cfg, label_noise=LabelNoiseConfig(
                 fraction=args.label_noise, band=cfg.label_noise.band))
