@@ -20,6 +20,8 @@ datasets:
             n_shifted: 60, scans_per_scene: 3, scene: {appearance: ambiguous}}
   indoor: {domain: indoor, kind: scans, seed: 0, n_train: 240, n_val: 60, n_test: 60,
            n_shifted: 60, scans_per_scene: 3, scene: {appearance: ambiguous}}
+  indoor_small: {domain: indoor, kind: scans, seed: 0, n_train: 24, n_val: 60, n_test: 60,
+                 n_shifted: 60, scans_per_scene: 3, scene: {appearance: ambiguous}}
   # feature pairs: the feature configs' sensors, more test pairs
   indoor_pairs: {domain: indoor, kind: pairs, seed: 0, n_train: 24, n_val: 6, n_test: 12,
                  n_shifted: 12, scans_per_scene: 4, scene: {appearance: ambiguous},
@@ -264,6 +266,26 @@ runs:
     dataset: indoor
     seeds: [0]
     set: {method.metric_weight: 0.1, optim.steps: 1500, val_every: 100000}
+  # ---- over-confident regime: long training on a small training set (24 scans, 125 epochs;
+  # val / test / test_shifted are the indoor dataset's own scenes) ----
+  - name: indoor_small_seg_se
+    config: config/train/indoor_segmentation_se.yaml
+    dataset: indoor_small
+    seeds: [0]
+    set: {optim.steps: 1500, val_every: 100000}
+    evaluate: [se, temp_scaling]
+  - name: indoor_small_seg_cue_plus_2stage
+    config: config/train/indoor_segmentation_cue_plus.yaml
+    dataset: indoor_small
+    seeds: [0]
+    init_from: indoor_small_seg_se
+    set: {method.two_stage: true, optim.steps: 0, optim.head_steps: 200, val_every: 100000}
+  - name: indoor_small_seg_cue_2stage
+    config: config/train/indoor_segmentation_cue.yaml
+    dataset: indoor_small
+    seeds: [0]
+    init_from: indoor_small_seg_se
+    set: {method.two_stage: true, optim.steps: 0, optim.head_steps: 200, val_every: 100000}
   # ---- the shipped files themselves (cue_core/weights), evaluated only ----
   - {name: shipped_outdoor_se, checkpoint: cue_core/weights/outdoor_se.pt, dataset: outdoor,
      evaluate: [se, temp_scaling]}

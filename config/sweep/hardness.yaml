@@ -28,3 +28,29 @@ runs:
     seeds: [0]
     set: {optim.steps: 1500, val_every: 100000}
     evaluate: [se]
+  # the issue's "10-minute run": about 10 min of one CPU thread here (with other jobs running)
+  - name: outdoor_distinct_seg_se_10min
+    config: config/train/outdoor_segmentation_se.yaml
+    dataset: outdoor_distinct
+    seeds: [0]
+    set: {optim.steps: 570, val_every: 100000}
+    evaluate: [se]
+  - name: indoor_distinct_seg_se_10min
+    config: config/train/indoor_segmentation_se.yaml
+    dataset: indoor_distinct
+    seeds: [0]
+    set: {optim.steps: 2200, val_every: 100000}
+    evaluate: [se]
+  # does the CUE variance flag errors of a more accurate network? (heads on the frozen 10-min se)
+  - name: outdoor_distinct_seg_cue_plus_2stage
+    config: config/train/outdoor_segmentation_cue_plus.yaml
+    dataset: outdoor_distinct
+    seeds: [0]
+    init_from: outdoor_distinct_seg_se_10min
+    set: {method.two_stage: true, optim.steps: 0, optim.head_steps: 200, val_every: 100000}
+  - name: indoor_distinct_seg_cue_plus_2stage
+    config: config/train/indoor_segmentation_cue_plus.yaml
+    dataset: indoor_distinct
+    seeds: [0]
+    init_from: indoor_distinct_seg_se_10min
+    set: {method.two_stage: true, optim.steps: 0, optim.head_steps: 200, val_every: 100000}
