@@ -96,7 +96,9 @@ def test_segmentation_metrics_equal_direct_computation(seg_model, tmp_path):
         native = np.zeros(lab.size)
         native[r.valid] = r.probs.max(1)
         u, ok = r.uncertainty[keep].astype(np.float64), r.label[keep] == lab[keep]
-        papers.append(_direct_paper_ece(u, ok))
+        # binned in the float32 the pipeline returns (as the library and the authors do): a
+        # float64 copy can move a point lying within rounding of a bin edge
+        papers.append(_direct_paper_ece(r.uncertainty[keep], ok))
         us.append(u)
         cs.append(r.confidence[keep].astype(np.float64))
         ns.append(native[keep])

@@ -382,3 +382,24 @@ def test_depth_camera_noise_grows_with_depth() -> None:
     near_err = np.nanstd(z[scan.label == 1] - 0.99)
     assert (scan.label == 1).sum() > 100 and (scan.label == 0).sum() > 100
     assert far_err > 3 * near_err
+
+
+@pytest.mark.parametrize("compensated", [False, True])
+def test_ir_amplitude_range_falloff_and_compensation(compensated: bool) -> None:
+    b = MeshBuilder("indoor")
+    far = b.new_instance(0, reflectivity=0.6)
+    b.box((0, 0, 4.0), (10, 10, 0.02), far)  # the same material 4 m and 1 m from the camera
+    near = b.new_instance(1, reflectivity=0.6)
+    b.box((-0.4, 0, 1.0), (0.6, 0.6, 0.02), near)
+    scene = b.build()
+    cfg = DepthCameraConfig(dropout=0, edge_dropout=0, flying_pixels=0, grazing_dropout=0,
+                            intensity_noise=0.0, intensity_range_compensated=compensated)
+    scan, _ = scan_depth(scene, np.eye(4), cfg, np.random.default_rng(0))
+    # facing surfaces near the optical axis: incidence falloff ~1 for both
+    centre = np.abs(scan.xyz[:, 0]) < 0.2 * np.abs(scan.xyz[:, 2])
+    a_far = np.median(scan.intensity[(scan.label == 0) & centre])
+    a_near = np.median(scan.intensity[(scan.label == 1)])
+    if compensated:
+        assert a_far == pytest.approx(a_near, rel=0.1)
+    else:  # 1 / (1 + (z / 3)^2): 0.36 at 4 m against 0.90 at 1 m
+        assert a_far / a_near == pytest.approx((1 + (1 / 3) ** 2) / (1 + (4 / 3) ** 2), rel=0.1)

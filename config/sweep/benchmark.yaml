@@ -37,50 +37,50 @@ runs:
   - name: outdoor_seg_se
     config: config/train/outdoor_segmentation_se.yaml
     dataset: outdoor
-    seeds: [0, 1, 2]
+    seeds: [0, 1, 2, 3, 4]
     set: {optim.steps: 400, val_every: 100000}
     evaluate: [se, temp_scaling, rg]
   - name: indoor_seg_se
     config: config/train/indoor_segmentation_se.yaml
     dataset: indoor
-    seeds: [0, 1, 2]
+    seeds: [0, 1, 2, 3, 4]
     set: {optim.steps: 1500, val_every: 100000}
     evaluate: [se, temp_scaling, rg]
   # ---- segmentation: CUE family, variance heads on the frozen se network ----
   - name: outdoor_seg_cue_plus_2stage
     config: config/train/outdoor_segmentation_cue_plus.yaml
     dataset: outdoor
-    seeds: [0, 1, 2]
+    seeds: [0, 1, 2, 3, 4]
     init_from: outdoor_seg_se
     set: {method.two_stage: true, optim.steps: 0, optim.head_steps: 200, val_every: 100000}
   - name: outdoor_seg_cue_plus_summed_2stage
     config: config/train/outdoor_segmentation_cue_plus_summed.yaml
     dataset: outdoor
-    seeds: [0, 1, 2]
+    seeds: [0, 1, 2, 3, 4]
     init_from: outdoor_seg_se
     set: {method.two_stage: true, optim.steps: 0, optim.head_steps: 200, val_every: 100000}
   - name: outdoor_seg_cue_2stage
     config: config/train/outdoor_segmentation_cue.yaml
     dataset: outdoor
-    seeds: [0, 1, 2]
+    seeds: [0, 1, 2, 3, 4]
     init_from: outdoor_seg_se
     set: {method.two_stage: true, optim.steps: 0, optim.head_steps: 200, val_every: 100000}
   - name: indoor_seg_cue_plus_2stage
     config: config/train/indoor_segmentation_cue_plus.yaml
     dataset: indoor
-    seeds: [0, 1, 2]
+    seeds: [0, 1, 2, 3, 4]
     init_from: indoor_seg_se
     set: {method.two_stage: true, optim.steps: 0, optim.head_steps: 200, val_every: 100000}
   - name: indoor_seg_cue_plus_summed_2stage
     config: config/train/indoor_segmentation_cue_plus_summed.yaml
     dataset: indoor
-    seeds: [0, 1, 2]
+    seeds: [0, 1, 2, 3, 4]
     init_from: indoor_seg_se
     set: {method.two_stage: true, optim.steps: 0, optim.head_steps: 200, val_every: 100000}
   - name: indoor_seg_cue_2stage
     config: config/train/indoor_segmentation_cue.yaml
     dataset: indoor
-    seeds: [0, 1, 2]
+    seeds: [0, 1, 2, 3, 4]
     init_from: indoor_seg_se
     set: {method.two_stage: true, optim.steps: 0, optim.head_steps: 200, val_every: 100000}
   # ---- geometric features: mu (FCGF hardest-contrastive) once, variance heads per method ----

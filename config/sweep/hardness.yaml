@@ -15,6 +15,14 @@ datasets:
                      n_shifted: 60, scans_per_scene: 3, scene: {appearance: distinct}}
   indoor_distinct: {domain: indoor, kind: scans, seed: 0, n_train: 240, n_val: 60, n_test: 60,
                     n_shifted: 60, scans_per_scene: 3, scene: {appearance: distinct}}
+  # + the IR amplitude with the range falloff divided out by the camera (a calibrated image)
+  indoor_distinct_rc: {domain: indoor, kind: scans, seed: 0, n_train: 240, n_val: 60, n_test: 60,
+                       n_shifted: 60, scans_per_scene: 3, scene: {appearance: distinct},
+                       camera: {intensity_range_compensated: true},
+                       shifted_camera: {width: 212, height: 120, hfov_deg: 86.0, noise_scale: 3.0,
+                                        dropout: 0.06, edge_dropout: 0.5, flying_pixels: 0.5,
+                                        height_range: [0.9, 1.9], intensity_noise: 0.06,
+                                        intensity_range_compensated: true}}
 runs:
   - name: outdoor_distinct_seg_se
     config: config/train/outdoor_segmentation_se.yaml
@@ -54,3 +62,9 @@ runs:
     seeds: [0]
     init_from: indoor_distinct_seg_se_10min
     set: {method.two_stage: true, optim.steps: 0, optim.head_steps: 200, val_every: 100000}
+  - name: indoor_distinct_rc_seg_se_10min
+    config: config/train/indoor_segmentation_se.yaml
+    dataset: indoor_distinct_rc
+    seeds: [0]
+    set: {optim.steps: 2200, val_every: 100000}
+    evaluate: [se]

@@ -86,6 +86,9 @@ class DepthCameraConfig:
     # reflectivity x incidence falloff x range falloff + noise; False = no intensity channel.
     intensity: bool = True
     intensity_noise: float = 0.03
+    # True: the camera divides the range falloff out with its own depth (a calibrated
+    # reflectivity image, as some ToF SDKs give), so only the incidence falloff remains.
+    intensity_range_compensated: bool = False
 
     def validate(self) -> None:
         check_range("camera.width", self.width, 4, 4096)

@@ -218,7 +218,9 @@ def scan_depth(scene: Scene, pose: np.ndarray, cfg: DepthCameraConfig, rng: np.r
     inten = None
     if cfg.intensity:
         refl = scene.reflectivity[instance].astype(np.float64)
-        amp = refl * (0.3 + 0.7 * hit["cos"]) / (1.0 + (np.where(valid, z, 0) / 3.0) ** 2)
+        amp = refl * (0.3 + 0.7 * hit["cos"])
+        if not cfg.intensity_range_compensated:
+            amp = amp / (1.0 + (np.where(valid, z, 0) / 3.0) ** 2)
         amp = np.clip(amp + cfg.intensity_noise * rng.normal(size=H * W), 0.0, 1.0)
         inten = np.where(valid, amp, 0.0).astype(np.float32)
     scan = Scan(xyz=xyz, intensity=inten, ring=None, label=label, instance=instance,
