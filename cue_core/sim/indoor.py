@@ -22,9 +22,9 @@ __all__ = ["make_room"]
 
 C = {name: i for i, name in enumerate(INDOOR.names)}
 
-# IR reflectivity range per class for ``SceneConfig.appearance == "distinct"``: typical materials
-# at ~850 nm (matte paint, wood, fabric, glass, white appliances and ceramics), neighbours still
-# overlapping. "ambiguous" (the default) draws most classes from one wide range instead.
+# IR reflectivity range per class for ``SceneConfig.appearance == "distinct"`` (the default):
+# typical materials at ~850 nm (matte paint, wood, fabric, glass, white appliances, ceramics),
+# neighbours still overlapping. "ambiguous" draws most classes from one wide range instead.
 _DISTINCT_REFL = {
     "wall": (0.70, 0.80), "floor": (0.25, 0.45), "cabinet": (0.45, 0.55), "bed": (0.80, 0.90),
     "chair": (0.15, 0.30), "sofa": (0.35, 0.45), "table": (0.55, 0.65), "door": (0.25, 0.35),

@@ -23,7 +23,8 @@ __all__ = ["make_street"]
 
 C = {name: i for i, name in enumerate(OUTDOOR.names)}
 
-# LiDAR reflectivity per class (mean, spread): overlapping on purpose.
+# LiDAR reflectivity per class (mean, spread) for ``appearance == "ambiguous"``: overlapping on
+# purpose.
 _REFL = {
     "road": (0.15, 0.06), "parking": (0.17, 0.06), "sidewalk": (0.25, 0.08),
     "other-ground": (0.22, 0.08), "building": (0.35, 0.15), "fence": (0.35, 0.15),
