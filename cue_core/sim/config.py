@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, get_args
 
 from cue_core.config import check_range
 from cue_core.errors import ConfigError
@@ -23,7 +23,12 @@ __all__ = [
     "DatasetConfig",
     "shifted_lidar",
     "shifted_camera",
+    "APPEARANCES",
 ]
+
+#: Per-class reflectivity kinds of :class:`SceneConfig` (``appearance``); the first is the default.
+Appearance = Literal["distinct", "ambiguous"]
+APPEARANCES: tuple[str, ...] = get_args(Appearance)
 
 
 @dataclass
@@ -124,11 +129,11 @@ class SceneConfig:
     # material's own, narrower range; "ambiguous" = overlapping ranges (most indoor classes one
     # wide range; the only kind before manifest format 2, used by the benchmark of
     # docs/results.md and the shipped models). Same geometry either way (the same random draws).
-    appearance: Literal["ambiguous", "distinct"] = "distinct"
+    appearance: Appearance = APPEARANCES[0]
 
     def validate(self) -> None:
-        if self.appearance not in ("ambiguous", "distinct"):
-            raise ConfigError(f"scene.appearance must be 'ambiguous' or 'distinct', "
+        if self.appearance not in APPEARANCES:
+            raise ConfigError(f"scene.appearance must be one of {list(APPEARANCES)}, "
                               f"got {self.appearance!r}")
         check_range("scene.furniture_density", self.furniture_density, 0.1, 5.0)
         check_range("scene.clutter", self.clutter, 0.0, 5.0)

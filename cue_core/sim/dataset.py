@@ -13,6 +13,7 @@ Layout::
 
 from __future__ import annotations
 
+import copy
 import json
 from collections.abc import Callable, Iterator
 from dataclasses import replace
@@ -160,7 +161,7 @@ def manifest_config(manifest: dict[str, Any]) -> DatasetConfig:
     if fmt not in READABLE_FORMATS:
         raise DataError(f"dataset manifest format {fmt!r} is not one of {READABLE_FORMATS}; "
                         "regenerate it with this version")
-    doc = json.loads(json.dumps(manifest["config"]))
+    doc = copy.deepcopy(manifest["config"])
     if fmt == 1:
         doc.setdefault("scene", {}).setdefault("appearance", "ambiguous")
     return from_dict(DatasetConfig, doc)

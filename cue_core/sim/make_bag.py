@@ -14,6 +14,8 @@ import sys
 import time
 from collections.abc import Sequence
 
+from cue_core.sim.config import APPEARANCES
+
 __all__ = ["main", "build_parser"]
 
 
@@ -45,7 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stamp of the first scan, seconds since the epoch (default: 1.7e9)")
     p.add_argument("--label-noise", type=float, default=0.0,
                    help="fraction of near-boundary labels flipped (default: 0)")
-    p.add_argument("--appearance", choices=["distinct", "ambiguous"], default="distinct",
+    p.add_argument("--appearance", choices=APPEARANCES, default=APPEARANCES[0],
                    help="per-class reflectivities (intensity): distinct = each class its "
                         "material's range; ambiguous = overlapping, what the shipped models were "
                         "trained on (default: distinct)")

@@ -13,6 +13,8 @@ import sys
 import time
 from collections.abc import Sequence
 
+from cue_core.sim.config import APPEARANCES
+
 __all__ = ["main", "build_parser"]
 
 
@@ -48,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--label-noise", type=float, default=None,
                    help="fraction of near-boundary labels flipped to the neighbouring class "
                         "(default: 0)")
-    p.add_argument("--appearance", choices=["distinct", "ambiguous"], default=None,
+    p.add_argument("--appearance", choices=APPEARANCES, default=None,
                    help="per-class reflectivities (LiDAR intensity / IR amplitude): distinct = "
                         "each class its material's range; ambiguous = overlapping ranges, the "
                         "benchmark's and the shipped models' data (default: distinct)")
