@@ -13,7 +13,7 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from scipy.optimize import minimize_scalar
@@ -24,21 +24,43 @@ from cue_core.errors import DataError
 __all__ = [
     "IsotonicCalibrator",
     "pav",
+    "PavBlocks",
     "fit_temperature",
     "CalibrationFile",
     "save_calibration",
     "load_calibration",
     "CALIBRATION_FORMAT",
     "CALIBRATION_VERSION",
+    "KNOT_KINDS",
 ]
 
 CALIBRATION_FORMAT = "cue_calibration"
 CALIBRATION_VERSION = 1
+#: How a map's knots were placed (see :class:`IsotonicCalibrator`).
+KNOT_KINDS = ("block_ends", "centres")
+
+
+class PavBlocks(NamedTuple):
+    """The blocks of a PAV fit, in increasing x: each covers the inputs lo..hi (both included).
+
+    Attributes:
+        lo: (B,) smallest input of each block (strictly increasing; lo[i + 1] > hi[i]).
+        hi: (B,) largest input of each block (hi >= lo).
+        centre: (B,) weighted mean input of each block.
+        value: (B,) fitted value (the block's weighted mean target), monotone.
+        weight: (B,) total weight of each block.
+    """
+
+    lo: np.ndarray
+    hi: np.ndarray
+    centre: np.ndarray
+    value: np.ndarray
+    weight: np.ndarray
 
 
 def pav(
     x: np.ndarray, y: np.ndarray, weights: np.ndarray | None = None, *, increasing: bool = False
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+) -> PavBlocks:
     """Weighted pool-adjacent-violators regression of y on x.
 
     Equal x values are pooled into one block first (a map cannot tell them apart), then
@@ -51,8 +73,8 @@ def pav(
         increasing: fit a non-decreasing map (default: non-increasing).
 
     Returns:
-        (centres (B,), values (B,), block weights (B,)): each block's weighted mean x (strictly
-        increasing), fitted value (monotone) and total weight.
+        The blocks (:class:`PavBlocks`): their input range, weighted mean input, fitted value
+        and total weight.
 
     Cost: a sort plus one Python step per distinct x (about a second per million).
     """
@@ -69,38 +91,46 @@ def pav(
         raise DataError("calibration inputs contain non-finite values; drop no-label points first")
     if np.any(w <= 0):
         raise DataError("calibration weights must be positive")
-    _, inv = np.unique(xs, return_inverse=True)
+    ux, inv = np.unique(xs, return_inverse=True)
     bw = np.bincount(inv, weights=w)
     bx = np.bincount(inv, weights=w * xs) / bw
     by = np.bincount(inv, weights=w * ys) / bw
     sign = 1.0 if increasing else -1.0
-    # stack-based PAV on sign * y (non-decreasing), blocks as (sum_w, sum_wx, sum_wy)
+    # stack-based PAV on sign * y (non-decreasing); a block is (sum_w, sum_wx, sum_wy, first
+    # distinct-x index); its last index is the next block's first minus one
     sw: list[float] = []
     swx: list[float] = []
     swy: list[float] = []
-    for wi, xi, yi in zip(bw.tolist(), bx.tolist(), (sign * by).tolist()):
+    first: list[int] = []
+    for i, (wi, xi, yi) in enumerate(zip(bw.tolist(), bx.tolist(), (sign * by).tolist())):
         sw.append(wi)
         swx.append(wi * xi)
         swy.append(wi * yi)
+        first.append(i)
         while len(sw) > 1 and swy[-2] / sw[-2] >= swy[-1] / sw[-1]:
             wlast, xlast, ylast = sw.pop(), swx.pop(), swy.pop()
+            first.pop()
             sw[-1] += wlast
             swx[-1] += xlast
             swy[-1] += ylast
     weight = np.array(sw)
-    centres = np.array(swx) / weight
-    values = sign * np.array(swy) / weight
-    return centres, values, weight
+    starts = np.array(first, dtype=np.int64)
+    ends = np.r_[starts[1:] - 1, ux.size - 1]
+    return PavBlocks(ux[starts], ux[ends], np.array(swx) / weight,
+                     sign * np.array(swy) / weight, weight)
 
 
 @dataclass(eq=False)
 class IsotonicCalibrator:
     """Monotone map raw uncertainty -> confidence = P(correct), fitted by PAV.
 
-    The map is piecewise linear between the PAV block centres ``x`` (strictly increasing, raw
-    uncertainty units) with values ``y`` in [0, 1] (non-increasing in uncertainty unless
-    ``increasing``), constant beyond the ends. NaN uncertainty maps to confidence 0 (a point
-    without a label).
+    The map is piecewise linear through the knots ``x`` (strictly increasing, raw uncertainty
+    units) with values ``y`` in [0, 1] (non-increasing in uncertainty unless ``increasing``),
+    constant beyond the ends. :meth:`fit` puts a knot at the smallest and the largest input of
+    every PAV block, so the map is constant over each block's range and linear only across the
+    gap between two blocks (as scikit-learn's isotonic regression); a knot per block centre
+    would let a one-point block at an extreme lift (or lower) every input between its centre
+    and the next block's. NaN uncertainty maps to confidence 0 (a point without a label).
 
     Example:
         >>> cal = IsotonicCalibrator.fit(val_uncertainty, val_correct)  # doctest: +SKIP
@@ -111,11 +141,17 @@ class IsotonicCalibrator:
     y: np.ndarray
     increasing: bool = False
     n_fit: int = 0
+    #: Where :meth:`fit` put the knots: "block_ends" (this version); "centres" marks a map
+    #: read from a file of an earlier version (one knot per PAV block centre): refit it.
+    knots: str = "block_ends"
 
     def __post_init__(self) -> None:
         self.x = np.asarray(self.x, dtype=np.float64).ravel()
         self.y = np.asarray(self.y, dtype=np.float64).ravel()
         _check_map(self.x, self.y, self.increasing)
+        if self.knots not in KNOT_KINDS:
+            raise DataError(f"calibration map knots must be one of {KNOT_KINDS}, "
+                            f"got {self.knots!r}")
 
     @classmethod
     def fit(
@@ -140,8 +176,11 @@ class IsotonicCalibrator:
             raise DataError("correct must be boolean or 0/1")
         if u.shape != c.shape:
             raise DataError(f"uncertainty {u.shape} and correct {c.shape} differ in length")
-        x, y, _ = pav(u, c.astype(np.float64), weights, increasing=increasing)
-        return cls(x, np.clip(y, 0.0, 1.0), increasing, int(u.size))
+        blocks = pav(u, c.astype(np.float64), weights, increasing=increasing)
+        x = np.stack([blocks.lo, blocks.hi], axis=1).ravel()
+        y = np.repeat(np.clip(blocks.value, 0.0, 1.0), 2)
+        keep = np.r_[True, np.diff(x) > 0]  # a one-value block needs one knot
+        return cls(x[keep], y[keep], increasing, int(u.size))
 
     def __call__(self, uncertainty: np.ndarray) -> np.ndarray:
         """Confidence in [0, 1] of each raw uncertainty; same shape as the input, float32."""
@@ -158,6 +197,7 @@ class IsotonicCalibrator:
             "y": [float(v) for v in self.y],
             "increasing": bool(self.increasing),
             "n_fit": int(self.n_fit),
+            "knots": self.knots,
         }
 
     @classmethod
@@ -177,9 +217,10 @@ class IsotonicCalibrator:
             raise DataError(f"calibration map x/y must be lists of numbers: {err}") from err
         increasing = data.get("increasing", False)
         n_fit = data.get("n_fit", 0)
+        knots = data.get("knots", "centres")  # maps written before the key existed
         if not isinstance(increasing, bool) or not isinstance(n_fit, int):
             raise DataError("calibration map 'increasing' must be bool and 'n_fit' an integer")
-        return cls(x, y, increasing, n_fit)
+        return cls(x, y, increasing, n_fit, knots)
 
 
 def _check_map(x: np.ndarray, y: np.ndarray, increasing: bool) -> None:

@@ -47,7 +47,13 @@ import subprocess
 import sys
 import time
 from collections.abc import Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from concurrent.futures import (
+    FIRST_COMPLETED,
+    Future,
+    ThreadPoolExecutor,
+    as_completed,
+    wait,
+)
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -66,6 +72,7 @@ __all__ = [
     "load_sweep",
     "plan_jobs",
     "run_sweep",
+    "recalibrate_sweep",
     "summarize",
     "main",
 ]
@@ -383,6 +390,71 @@ def run_sweep(cfg: SweepConfig, only: Sequence[str] = ()) -> int:
     return len(failed)
 
 
+def _map_is_current(model: Path) -> bool:
+    """Whether ``model``'s confidence map was fitted by this version (or it has none)."""
+    from cue_core.checkpoint import load_checkpoint
+
+    cal = load_checkpoint(model).inference.calibrator
+    return cal is None or cal.knots == "block_ends"
+
+
+def recalibrate_job(cfg: SweepConfig, job: Job) -> dict[str, Any] | None:
+    """Refit one finished job's confidence map and re-score the methods that use it.
+
+    A trained job's ``model.pt`` gets a new temperature and map (``cue_core.train
+    --recalibrate``); an evaluated file (``checkpoint:`` runs, e.g. shipped models) is not
+    touched (re-ship it), only re-scored. The checkpoint's own method is the one that reads
+    its map, so only its evaluations are redone; then the result document is rewritten.
+    Returns None when the job has no result yet (nothing to redo: ``run`` does it all).
+    """
+    if not job.result.is_file():
+        return None
+    py = sys.executable
+    if job.run.checkpoint:
+        model = Path(job.run.checkpoint)
+    else:
+        model = job.dir / "model.pt"
+        if not _map_is_current(model):
+            cmd = [py, "-m", "cue_core.train", "--config", str(job.dir / "config.yaml"),
+                   "--out", str(job.dir), "--data", str(job.data), "--threads",
+                   str(cfg.threads), "--no-progress", "--recalibrate"]
+            _run(cmd, job.dir / "train.log", cfg.threads)
+    from cue_core.checkpoint import load_checkpoint
+
+    own = load_checkpoint(model).method
+    stamp = model.stat().st_mtime
+    for split in job.run.splits:
+        res = job.dir / "eval" / f"{own}_{split}" / "results.json"
+        if res.is_file() and res.stat().st_mtime < stamp:
+            res.unlink()  # scored with the previous map
+    return run_job(cfg, job)
+
+
+def recalibrate_sweep(cfg: SweepConfig, only: Sequence[str] = ()) -> int:
+    """:func:`recalibrate_job` for every finished job (``cfg.jobs`` at once); returns failures.
+
+    Resumable: a job whose map is already current and whose evaluations are newer than its
+    model is only re-read.
+    """
+    jobs = [j for j in plan_jobs(cfg) if (not only or j.run.name in only) and j.result.is_file()]
+    print(f"[sweep] recalibrate {len(jobs)} finished jobs, {cfg.jobs} at once x "
+          f"{cfg.threads} threads", flush=True)
+    failed = 0
+    with ThreadPoolExecutor(max_workers=cfg.jobs) as pool:
+        futures = {pool.submit(recalibrate_job, cfg, j): (j, time.monotonic()) for j in jobs}
+        for k, fut in enumerate(as_completed(futures), 1):
+            j, t0 = futures[fut]
+            try:
+                doc = fut.result()
+                print(f"[sweep] [{k}/{len(jobs)}] recalibrated {j.key} in "
+                      f"{time.monotonic() - t0:.0f} s: {_headline(doc) if doc else 'no result'}",
+                      flush=True)
+            except Exception as err:  # noqa: BLE001 - one failed job must not stop the others
+                failed += 1
+                print(f"[sweep] [{k}/{len(jobs)}] FAILED {j.key}: {err}", flush=True)
+    return failed
+
+
 # -- summary -----------------------------------------------------------------------------------
 
 
@@ -501,24 +573,30 @@ def build_parser() -> argparse.ArgumentParser:
                "  python -m cue_core.sweep run --config config/sweep/benchmark.yaml\n"
                "  python -m cue_core.sweep run --config config/sweep/benchmark.yaml --only "
                "outdoor_seg_se --jobs 1\n"
+               "  python -m cue_core.sweep recalibrate --config config/sweep/benchmark.yaml\n"
                "  python -m cue_core.sweep table --config config/sweep/benchmark.yaml\n"
                "  python -m cue_core.sweep plan --config config/sweep/benchmark.yaml")
     sub = p.add_subparsers(dest="command", required=True)
     for name, text in (("run", "train and evaluate every pending (run, seed)"),
                        ("plan", "list the jobs and whether each is done; check the configs"),
+                       ("recalibrate", "refit the confidence map of every finished job whose "
+                        "map an earlier version fitted, re-score the methods that read it and "
+                        "rewrite the results (evaluated files such as shipped models: "
+                        "re-score only, re-ship them first)"),
                        ("table", "aggregate OUT/results into OUT/summary.json and summary.md")):
         sp = sub.add_parser(name, help=text, description=text)
         sp.add_argument("--config", required=True, help="sweep YAML (SweepConfig)")
         sp.add_argument("--out", default=None, help="output directory (default: the file's out)")
-        if name == "run":
+        if name in ("run", "recalibrate"):
             sp.add_argument("--only", nargs="*", default=[], metavar="RUN",
                             help="run only these run names")
             sp.add_argument("--jobs", type=int, default=None,
                             help="jobs at once (default: the file's jobs)")
             sp.add_argument("--threads", type=int, default=None,
                             help="torch threads per job (default: the file's threads)")
-            sp.add_argument("--order", choices=["seed", "run"], default=None,
-                            help="job order (default: the file's order)")
+            if name == "run":
+                sp.add_argument("--order", choices=["seed", "run"], default=None,
+                                help="job order (default: the file's order)")
     return p
 
 
@@ -534,6 +612,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             cfg.order = args.order or cfg.order
             cfg.validate()
             return 1 if run_sweep(cfg, args.only) else 0
+        if args.command == "recalibrate":
+            cfg.jobs = args.jobs or cfg.jobs
+            cfg.threads = args.threads or cfg.threads
+            cfg.validate()
+            return 1 if recalibrate_sweep(cfg, args.only) else 0
         if args.command == "plan":
             check_configs(cfg)
             for j in plan_jobs(cfg):

@@ -78,7 +78,7 @@ from cue_core.voxel import voxelize
 __all__ = [
     "DataConfig", "RegionNoiseConfig", "MethodSection", "OptimConfig", "AugmentConfig",
     "CEMConfig", "TrainConfig", "Cloud", "PairSample", "SegInput", "Trainer", "TrainResult",
-    "load_train_config", "train", "main", "point_features", "voxel_labels", "region_noise_mask",
+    "load_train_config", "train", "recalibrate", "main", "point_features", "voxel_labels", "region_noise_mask",
     "prepare_scan", "segmentation_input", "feature_input", "DistInfo",
 ]
 
@@ -1271,6 +1271,52 @@ class Trainer:
         return TrainResult(path, step, self.last_val, self.out)
 
 
+def recalibrate(
+    cfg: TrainConfig, out: str | Path, *, data_dir: str | Path | None = None,
+    command: str = "",
+) -> dict[str, Any]:
+    """Refit the temperature and confidence map of ``out/model.pt`` on the validation split.
+
+    For a model trained before a change of the calibration code: the weights, training
+    metadata and validation metrics stay, only the fitted inference state (temperature for
+    se / temp_scaling, isotonic map) is replaced, fitted exactly as at the end of training
+    (same validation scans, same point subsample). The file is rewritten in place.
+
+    Args:
+        cfg: the configuration the model was trained with (``out/config.yaml``).
+        out: the training output directory holding ``model.pt``.
+        data_dir: dataset directory overriding ``cfg.data.dir``.
+        command: the command line recorded in the checkpoint's metadata.
+
+    Returns:
+        The new calibration info (as stored under the checkpoint's ``calibration`` key).
+    """
+    from cue_core.checkpoint import load_checkpoint
+    from cue_core.resources import git_hash
+
+    path = Path(out) / "model.pt"
+    ck = load_checkpoint(path)
+    if ck.method != cfg.method.name or ck.model.task != cfg.model.task:
+        raise ConfigError(f"{path} is a {ck.method} {ck.model.task} model, the config trains "
+                          f"{cfg.method.name} {cfg.model.task}")
+    trainer = Trainer(replace(cfg, init_checkpoint=""), out, data_dir, False, command)
+    trainer.net.load_state_dict(ck.net.state_dict())
+    if trainer.aux is not None and ck.inference.aux_head is not None:
+        trainer.aux.load_state_dict(ck.inference.aux_head.state_dict())
+    trainer.inference = replace(ck.inference, aux_head=None)
+    calib = trainer.calibrate()
+    meta = dict(ck.meta)
+    meta["calibration"] = calib
+    meta["recalibrated"] = {"git_hash": git_hash(), "time": time.strftime("%Y-%m-%d %H:%M:%S"),
+                            "command": command}
+    inference = replace(trainer.inference, aux_head=trainer.aux)
+    save_checkpoint(path, trainer.net, method=ck.method, domain=ck.domain,
+                    class_names=ck.class_names, class_colors=ck.class_colors,
+                    input_fields=ck.input_fields, inference=inference,
+                    meta=json.loads(json.dumps(meta, default=str)))
+    return calib
+
+
 def train(
     cfg: TrainConfig, out: str | Path | None = None, *, data_dir: str | Path | None = None,
     max_steps: int | None = None, resume: bool = False, progress: bool = True,
@@ -1315,6 +1361,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=None, metavar="N",
                    help="torch intra-op threads per process (overrides the config's 'threads')")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--recalibrate", action="store_true",
+                   help="train nothing: refit the temperature and confidence map of the "
+                        "finished OUT/model.pt on the validation split (after a change of the "
+                        "calibration code) and rewrite it; weights and metrics stay")
     return p
 
 
@@ -1331,6 +1381,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         out = args.out or cfg.out or str(Path("runs") / Path(args.config).stem)
         command = " ".join(shlex.quote(a) for a in (sys.argv if argv is None else
                                                     ["cue_core.train", *argv]))
+        if args.recalibrate:
+            if args.resume or args.max_steps is not None:
+                raise ConfigError("--recalibrate trains nothing: drop --resume / --max-steps")
+            calib = recalibrate(cfg, out, data_dir=args.data, command=command)
+            print(json.dumps({"checkpoint": str(Path(out) / "model.pt"), "calibration": calib},
+                             default=float))
+            return 0
         result = train(cfg, out, data_dir=args.data, max_steps=args.max_steps,
                        resume=args.resume, progress=not args.no_progress, command=command)
     except CueError as err:

@@ -31,10 +31,12 @@ def _miscalibrated(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_pav_small_example() -> None:
-    x, y, w = pav(np.array([1.0, 2.0, 3.0, 4.0]), np.array([1.0, 0.0, 1.0, 0.0]))
-    np.testing.assert_allclose(x, [1.0, 2.5, 4.0])
-    np.testing.assert_allclose(y, [1.0, 0.5, 0.0])
-    np.testing.assert_allclose(w, [1.0, 2.0, 1.0])
+    b = pav(np.array([1.0, 2.0, 3.0, 4.0]), np.array([1.0, 0.0, 1.0, 0.0]))
+    np.testing.assert_allclose(b.centre, [1.0, 2.5, 4.0])
+    np.testing.assert_allclose(b.lo, [1.0, 2.0, 4.0])
+    np.testing.assert_allclose(b.hi, [1.0, 3.0, 4.0])
+    np.testing.assert_allclose(b.value, [1.0, 0.5, 0.0])
+    np.testing.assert_allclose(b.weight, [1.0, 2.0, 1.0])
 
 
 def test_pav_matches_scipy_isotonic_regression_with_ties_and_weights() -> None:
@@ -42,7 +44,7 @@ def test_pav_matches_scipy_isotonic_regression_with_ties_and_weights() -> None:
     x = np.round(rng.uniform(0, 1, 400), 2)  # ties
     y = (rng.uniform(size=400) < 1 - x).astype(float)
     w = rng.uniform(0.5, 2.0, 400)
-    centres, values, weights = pav(x, y, w)
+    lo, hi, centres, values, weights = pav(x, y, w)
     # reference: pool ties first, then scipy's (independent) weighted isotonic regression
     ux, inv = np.unique(x, return_inverse=True)
     bw = np.bincount(inv, weights=w)
@@ -57,6 +59,8 @@ def test_pav_matches_scipy_isotonic_regression_with_ties_and_weights() -> None:
         np.testing.assert_allclose(ref[s:e + 1], v, atol=1e-12)
         np.testing.assert_allclose(np.average(ux[s:e + 1], weights=bw[s:e + 1]),
                                    centres[list(starts).index(s)], atol=1e-12)
+    np.testing.assert_array_equal(lo, ux[starts])
+    np.testing.assert_array_equal(hi, ux[ends])
     assert weights.sum() == pytest.approx(w.sum())
     assert np.all(np.diff(centres) > 0) and np.all(np.diff(values) < 0)
 
@@ -76,6 +80,22 @@ def test_isotonic_is_monotone_bounded_and_handles_nan() -> None:
     inc = IsotonicCalibrator.fit(-u, ok, increasing=True)
     assert np.all(np.diff(inc(grid)) >= 0)
     np.testing.assert_allclose(inc(-u[:50]), cal(u[:50]), atol=1e-6)
+
+
+def test_map_is_constant_inside_each_block() -> None:
+    # a one-point block at the low end (y = 1) beside one large block: the map must give the
+    # large block's value over its whole range, not ramp from 1.0 down to its centre
+    u = np.r_[0.002, np.linspace(0.0075, 1.0, 999)]
+    ok = np.r_[True, np.arange(999) % 3 != 0]  # 2/3 correct, no trend: one block
+    cal = IsotonicCalibrator.fit(u, ok)
+    assert cal.x.size == 3  # [0.002] then [0.0075 .. 1.0]
+    conf = cal(u[1:])
+    np.testing.assert_allclose(conf, ok[1:].mean(), atol=1e-6)
+    assert cal(np.array([0.001]))[0] == pytest.approx(1.0)
+    # in the gap between two blocks the map is linear
+    assert cal(np.array([0.00475]))[0] == pytest.approx((1.0 + ok[1:].mean()) / 2, abs=1e-6)
+    # calibrated ECE of its own fit data is 0 up to binning of the constant values
+    assert expected_calibration_error(cal(u), ok) < 1e-6
 
 
 def test_ties_are_pooled() -> None:
@@ -106,6 +126,10 @@ def test_dict_round_trip_and_json_safety() -> None:
     np.testing.assert_array_equal(back.x, cal.x)
     np.testing.assert_array_equal(back(u), cal(u))
     assert back.n_fit == 2000
+    assert back.knots == cal.knots == "block_ends"
+    # a map of an earlier version (no 'knots' key) loads, marked for a refit
+    old = {k: v for k, v in d.items() if k != "knots"}
+    assert IsotonicCalibrator.from_dict(old).knots == "centres"
 
 
 @pytest.mark.parametrize(
@@ -118,6 +142,7 @@ def test_dict_round_trip_and_json_safety() -> None:
         ({"kind": "isotonic", "x": [0, 1], "y": [1.5, 0.2]}, r"\[0, 1\]"),
         ({"kind": "isotonic", "x": [0, 1], "y": ["a", 0.2]}, "numbers"),
         ({"kind": "isotonic", "x": [0, 1, 2], "y": [0.5, 0.2]}, "equal-length"),
+        ({"kind": "isotonic", "x": [0, 1], "y": [0.5, 0.2], "knots": "mid"}, "knots"),
     ],
 )
 def test_from_dict_rejects_bad_maps(bad: dict, match: str) -> None:

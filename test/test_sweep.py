@@ -2,15 +2,26 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
 from cue_core.config import save_yaml
 from cue_core.errors import ConfigError
-from cue_core.sweep import load_sweep, main, plan_jobs, run_sweep, summarize, training_config
+from cue_core.sweep import (
+    SweepConfig,
+    load_sweep,
+    main,
+    plan_jobs,
+    recalibrate_sweep,
+    run_sweep,
+    summarize,
+    training_config,
+)
 from train_helpers import tiny_config
 
 TINY_LIDAR = {"beams": 16, "azimuth_steps": 256}
@@ -83,12 +94,48 @@ def test_sweep_runs_resumes_and_summarizes(tmp_path: Path,
         se_doc["evals"]["se"]["test"]["metrics"]["miou"])
     assert model.stat().st_mtime_ns == stamp
 
+    _recalibrate_old_map(cfg, out)
+
     summary = summarize(out)
     rows = {(r["run"], r["method"], r["split"]): r for r in summary["rows"]}
     assert rows[("se", "se", "test")]["metrics"]["miou"]["n"] == 2
     assert rows[("cue_2stage", "cue", "test_shifted")]["metrics"]["miou"]["n"] == 1
     md = (out / "summary.md").read_text()
     assert "### cue_2stage" in md and "shifted miou" in md and "| se | rg | 2 |" in md
+
+
+def _recalibrate_old_map(cfg: SweepConfig, out: Path) -> None:
+    """`sweep recalibrate` refits a map of an earlier version and re-scores only its method."""
+    import torch
+
+    from cue_core.calibration import IsotonicCalibrator
+    from cue_core.checkpoint import load_checkpoint, save_checkpoint
+
+    path = out / "cue_2stage" / "s0" / "model.pt"
+    ck = load_checkpoint(path)
+    new = ck.inference.calibrator
+    old = IsotonicCalibrator([0.0, 1.0], [1.0, 0.0], knots="centres")  # an earlier fit's map
+    save_checkpoint(path, ck.net, method=ck.method, domain=ck.domain,
+                    class_names=ck.class_names, class_colors=ck.class_colors,
+                    input_fields=ck.input_fields, meta=ck.meta,
+                    inference=dataclasses.replace(ck.inference, calibrator=old))
+    cue_eval = out / "cue_2stage" / "s0" / "eval" / "cue_test" / "results.json"
+    se_eval = out / "se" / "s0" / "eval" / "se_test" / "results.json"
+    se_model = out / "se" / "s0" / "model.pt"
+    stamps = {p: p.stat().st_mtime_ns for p in (cue_eval, se_eval, se_model)}
+    assert recalibrate_sweep(cfg) == 0
+    back = load_checkpoint(path)
+    assert back.inference.calibrator.knots == "block_ends"
+    np.testing.assert_array_equal(back.inference.calibrator.x, new.x)  # the same fit again
+    assert "recalibrated" in back.meta and back.meta["step"] == ck.meta["step"]
+    for k, v in ck.net.state_dict().items():
+        assert torch.equal(back.net.state_dict()[k], v), k
+    assert cue_eval.stat().st_mtime_ns > stamps[cue_eval]  # re-scored with the new map
+    assert se_eval.stat().st_mtime_ns == stamps[se_eval]  # current maps: nothing redone
+    assert se_model.stat().st_mtime_ns == stamps[se_model]
+    redone = cue_eval.stat().st_mtime_ns
+    assert recalibrate_sweep(cfg) == 0  # resumable: nothing left to redo
+    assert cue_eval.stat().st_mtime_ns == redone
 
 
 def test_sweep_config_errors(tmp_path: Path) -> None:
