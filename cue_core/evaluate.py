@@ -37,6 +37,7 @@ from cue_core.metrics import (
     ConfusionMatrix,
     PaperECE,
     RegistrationECE,
+    ScanResampledMetrics,
     adaptive_calibration_error,
     auroc,
     aurc,
@@ -182,17 +183,9 @@ def _segmentation_metrics(ev: SegmentationEvaluation, names: Sequence[str], n_bo
     if n_boot <= 0:
         return
     s = ev.confusion.shape[0]
-    rows = [np.flatnonzero(ev.scan == k) for k in range(s)]
-
-    def pooled(idx: np.ndarray) -> np.ndarray:
-        return np.concatenate([rows[i] for i in idx])
-
-    def metric_fn(fn: Any) -> Any:
-        def inner(idx: np.ndarray) -> float:
-            sel = pooled(idx)
-            return float(fn(sel)) if sel.size else float("nan")
-        return inner
-
+    # pooled point metrics of each resample from per-scan weights (exact, no re-pooling)
+    pooled = ScanResampledMetrics(ev.scan, s, ev.uncertainty, err,
+                                  {"ece": ev.confidence, "ece_native": ev.native_confidence})
     ev.ci = {
         "miou": _ci(bootstrap_ci(lambda idx: iou_from_confusion(
             ev.confusion[idx].sum(0), ev.missed[idx].sum(0))[0], n_boot, seed=seed,
@@ -202,14 +195,12 @@ def _segmentation_metrics(ev: SegmentationEvaluation, names: Sequence[str], n_bo
                                                        + ev.missed[idx].sum())),
             n_boot, seed=seed, n_scans=s)),
         "paper_ece": _ci(bootstrap_ci(paper.per_scan, n_boot, seed=seed)),
-        "ece": _ci(bootstrap_ci(metric_fn(lambda sel: expected_calibration_error(
-            ev.confidence[sel], ev.correct[sel])), n_boot, seed=seed, n_scans=s)),
-        "ece_native": _ci(bootstrap_ci(metric_fn(lambda sel: expected_calibration_error(
-            ev.native_confidence[sel], ev.correct[sel])), n_boot, seed=seed, n_scans=s)),
-        "auroc": _ci(bootstrap_ci(metric_fn(lambda sel: auroc(
-            ev.uncertainty[sel], err[sel])), n_boot, seed=seed, n_scans=s)),
-        "aurc": _ci(bootstrap_ci(metric_fn(lambda sel: aurc(
-            ev.uncertainty[sel], err[sel])), n_boot, seed=seed, n_scans=s)),
+        "ece": _ci(bootstrap_ci(lambda idx: pooled.ece("ece", idx), n_boot, seed=seed,
+                                n_scans=s)),
+        "ece_native": _ci(bootstrap_ci(lambda idx: pooled.ece("ece_native", idx), n_boot,
+                                       seed=seed, n_scans=s)),
+        "auroc": _ci(bootstrap_ci(pooled.auroc, n_boot, seed=seed, n_scans=s)),
+        "aurc": _ci(bootstrap_ci(pooled.aurc, n_boot, seed=seed, n_scans=s)),
     }
 
 

@@ -52,6 +52,7 @@ __all__ = [
     "auroc",
     "risk_coverage_curve",
     "aurc",
+    "ScanResampledMetrics",
     "ConfusionMatrix",
     "iou_from_confusion",
     "miou",
@@ -927,6 +928,125 @@ def aurc(uncertainty: np.ndarray, error: np.ndarray, *, excess: bool = False) ->
         ideal = np.maximum(0.0, k - (n - n_err)) / k
         value -= float(ideal.mean())
     return value
+
+
+class ScanResampledMetrics:
+    """Pooled point metrics of any resample of scans, exactly, without re-pooling the points.
+
+    A scan bootstrap pools the points of the drawn scans, each scan repeated as often as it was
+    drawn (its weight w_s). Here a replicate costs far less than re-pooling and sorting:
+
+    * AUROC = w^T A w / ((w . n_err) (w . n_ok)), with A[s, t] the Mann-Whitney count of the
+      errors of scan s against the correct points of scan t (ties 1/2), computed once;
+    * standard ECE from per-scan bin sums (count, correct, confidence), a (S, B) product;
+    * AURC from the points sorted once, weighted by their scan's draw count (ties at their
+      group's mean rate), with a table of harmonic numbers.
+
+    All three equal :func:`auroc`, :func:`aurc` and :func:`expected_calibration_error` of the
+    re-pooled points (to rounding).
+
+    Args:
+        scan: (N,) scan index of each point, in [0, n_scans).
+        n_scans: number of scans S.
+        uncertainty: (N,) raw uncertainty.
+        error: (N,) bool, True where wrong.
+        confidences: named (N,) confidences in [0, 1] whose ECE is wanted (e.g. calibrated
+            and native), scored against ``~error``.
+        n_bins: ECE bins (equal width, as :func:`expected_calibration_error`).
+    """
+
+    def __init__(self, scan: np.ndarray, n_scans: int, uncertainty: np.ndarray,
+                 error: np.ndarray, confidences: dict[str, np.ndarray] | None = None,
+                 n_bins: int = 15) -> None:
+        u, e = _ranking_inputs(uncertainty, error)
+        sc = np.asarray(scan, dtype=np.int64).ravel()
+        if sc.shape != u.shape:
+            raise DataError(f"scan {sc.shape} and uncertainty {u.shape} differ in length")
+        if sc.size and (sc.min() < 0 or sc.max() >= n_scans):
+            raise DataError(f"scan indices must lie in [0, {n_scans})")
+        self.n_scans = s = int(n_scans)
+        # AUROC: pairwise scan-by-scan Mann-Whitney counts. With the errors sorted (ue, their
+        # scans se) and cum_s(k) = errors of scan s among the first k, a correct point at u
+        # with q = #errors <= u, p = #errors < u adds E_s - cum_s(q) + (cum_s(q) - cum_s(p)) / 2
+        # to A[s, t]; sum_j cum_s(k_j) = sum over errors i of scan s of #{j: k_j > i}.
+        self._n_err = np.bincount(sc[e], minlength=s).astype(np.float64)
+        self._n_ok = np.bincount(sc[~e], minlength=s).astype(np.float64)
+        order_e = np.argsort(u[e], kind="mergesort")
+        ue, se = u[e][order_e], sc[e][order_e]
+        n_e = ue.size
+        ok_by_scan = np.split(u[~e][np.argsort(sc[~e], kind="stable")],
+                              np.cumsum(self._n_ok.astype(np.int64))[:-1])
+
+        def summed_cum(k: np.ndarray) -> np.ndarray:
+            at_least = np.cumsum(np.bincount(k, minlength=n_e + 1)[::-1])[::-1]
+            return np.bincount(se, weights=at_least[1:], minlength=s)
+
+        self._pairs = np.zeros((s, s))
+        for t, ok_t in enumerate(ok_by_scan):
+            if ok_t.size == 0 or n_e == 0:
+                continue
+            q = np.searchsorted(ue, ok_t, side="right")
+            p = np.searchsorted(ue, ok_t, side="left")
+            self._pairs[:, t] = ok_t.size * self._n_err - 0.5 * (summed_cum(q) + summed_cum(p))
+        # AURC: points in increasing uncertainty; tie groups start at _starts (None: no ties)
+        order = np.argsort(u, kind="mergesort")
+        us = u[order]
+        starts = np.flatnonzero(np.r_[True, us[1:] != us[:-1]])
+        self._starts = starts if starts.size < us.size else None
+        self._scan_sorted = sc[order]
+        self._err_sorted = e[order].astype(np.float64)
+        # ECE: per-scan sums per bin
+        _check_n_bins(n_bins)
+        edges = np.linspace(0.0, 1.0, n_bins + 1)
+        self._bins: dict[str, np.ndarray] = {}
+        for name, conf in (confidences or {}).items():
+            c, ok = _confidence_inputs(conf, ~e)
+            idx = np.clip(np.searchsorted(edges, c, side="left") - 1, 0, n_bins - 1)
+            flat = sc * n_bins + idx
+            sums = [np.bincount(flat, weights=v, minlength=s * n_bins).reshape(s, n_bins)
+                    for v in (np.ones_like(c), ok.astype(np.float64), c)]
+            self._bins[name] = np.stack(sums)  # (3, S, B): count, correct, confidence
+
+    def draw_counts(self, idx: np.ndarray) -> np.ndarray:
+        """(S,) how often each scan is in the resample ``idx`` (scan indices, with repeats)."""
+        return np.bincount(np.asarray(idx, np.int64), minlength=self.n_scans).astype(np.float64)
+
+    def auroc(self, idx: np.ndarray) -> float:
+        """:func:`auroc` of the pooled resample ``idx``; NaN without errors or without hits."""
+        w = self.draw_counts(idx)
+        n_pos, n_neg = float(w @ self._n_err), float(w @ self._n_ok)
+        if n_pos <= 0 or n_neg <= 0:
+            return float("nan")
+        return float(w @ self._pairs @ w / (n_pos * n_neg))
+
+    def aurc(self, idx: np.ndarray) -> float:
+        """:func:`aurc` of the pooled resample ``idx`` (ties at their group's mean rate)."""
+        w = self.draw_counts(idx)[self._scan_sorted]
+        err_w = w * self._err_sorted
+        if self._starts is not None:
+            err_w, w = np.add.reduceat(err_w, self._starts), np.add.reduceat(w, self._starts)
+        keep = w > 0
+        err_w, w = err_w[keep], w[keep]
+        total = int(round(w.sum()))
+        if total <= 0:
+            return float("nan")
+        end = np.cumsum(w).round().astype(np.int64)  # points kept up to each group's end
+        k0 = end - w.round().astype(np.int64)  # ... before it
+        c0 = np.cumsum(err_w) - err_w  # errors among those
+        rate = err_w / w
+        # sum over j = 1..n of (c0 + j rate) / (k0 + j) = c0 dh + rate (n - k0 dh),
+        # dh = H(k0 + n) - H(k0) from a table of harmonic numbers (weights are counts)
+        harmonic = np.r_[0.0, np.cumsum(1.0 / np.arange(1, total + 1, dtype=np.float64))]
+        dh = harmonic[end] - harmonic[k0]
+        return float(np.sum(c0 * dh + rate * (w - k0 * dh)) / total)
+
+    def ece(self, name: str, idx: np.ndarray) -> float:
+        """:func:`expected_calibration_error` of confidence ``name`` on the resample ``idx``."""
+        counts, ok, conf = np.tensordot(self.draw_counts(idx), self._bins[name], axes=(0, 1))
+        total = counts.sum()
+        if total <= 0:
+            return float("nan")
+        return float(np.sum(np.abs(ok - conf)) / total)
 
 
 # --------------------------------------------------------------------------------------------

@@ -41,6 +41,15 @@ def _plain(value: Any) -> Any:
     return value
 
 
+def _refit_note(meta: dict[str, Any]) -> str:
+    """Card text for a map refitted after training (``cue_core.train --recalibrate``)."""
+    refit = meta.get("recalibrated")
+    if not isinstance(refit, dict):
+        return ""
+    return (f"; refitted on {refit.get('time', '?')} (git `{refit.get('git_hash', '?')}`) "
+            "with `python -m cue_core.train --recalibrate`, weights unchanged")
+
+
 def model_card(ckpt: Checkpoint, name: str) -> str:
     """Markdown model card of a checkpoint (from its metadata only)."""
     meta = {k: _plain(v) for k, v in ckpt.meta.items()}
@@ -60,7 +69,7 @@ def model_card(ckpt: Checkpoint, name: str) -> str:
         f"- data: simulated (`cue_core.sim`), seed {meta.get('data_seed', '?')}",
         f"- calibration: isotonic map fitted on the validation split "
         f"({(meta.get('calibration') or {}).get('calibration_points', '?')} points); "
-        f"temperature {ckpt.inference.temperature:.4f}",
+        f"temperature {ckpt.inference.temperature:.4f}" + _refit_note(meta),
         f"- package {meta.get('package_version', '?')}, git `{meta.get('git_hash', '?')}`",
         "",
         "## Command",

@@ -1285,7 +1285,8 @@ def recalibrate(
     Args:
         cfg: the configuration the model was trained with (``out/config.yaml``).
         out: the training output directory holding ``model.pt``.
-        data_dir: dataset directory overriding ``cfg.data.dir``.
+        data_dir: dataset directory; None = the one the checkpoint was trained on (its
+            metadata's ``data``) if it still exists, else ``cfg``'s.
         command: the command line recorded in the checkpoint's metadata.
 
     Returns:
@@ -1299,6 +1300,11 @@ def recalibrate(
     if ck.method != cfg.method.name or ck.model.task != cfg.model.task:
         raise ConfigError(f"{path} is a {ck.method} {ck.model.task} model, the config trains "
                           f"{cfg.method.name} {cfg.model.task}")
+    trained_on = ck.meta.get("data")
+    if data_dir is None and trained_on and (Path(trained_on) / "manifest.json").is_file():
+        # the dataset the model was trained and first calibrated on; a config written by an
+        # earlier version may resolve to other data now that defaults (e.g. appearance) moved
+        data_dir = trained_on
     trainer = Trainer(replace(cfg, init_checkpoint=""), out, data_dir, False, command)
     trainer.net.load_state_dict(ck.net.state_dict())
     if trainer.aux is not None and ck.inference.aux_head is not None:

@@ -15,6 +15,7 @@ from cue_core.metrics import (
     ConfusionMatrix,
     PaperECE,
     RegistrationECE,
+    ScanResampledMetrics,
     StandardECE,
     adaptive_calibration_error,
     aurc,
@@ -475,3 +476,24 @@ def test_bootstrap_with_a_metric_function_over_scans() -> None:
     assert ci.low < ci.estimate < ci.high and ci.high - ci.low < 0.2
     with pytest.raises(ConfigError, match="n_scans"):
         bootstrap_ci(fn)
+
+
+def test_scan_resampled_metrics_equal_pooling_the_drawn_scans() -> None:
+    rng = _rng(17)
+    n = rng.integers(0, 400, 25)
+    n[4] = 0  # a scan without labelled points
+    scan = np.repeat(np.arange(25), n)
+    u = np.round(rng.gamma(2.0, 0.5, scan.size), 2)  # many ties
+    err = rng.uniform(size=scan.size) < 1 / (1 + np.exp(-(u - 1.0)))
+    conf = np.clip(1.0 - u / 4.0, 0.0, 1.0)
+    m = ScanResampledMetrics(scan, 25, u, err, {"c": conf})
+    rows = [np.flatnonzero(scan == k) for k in range(25)]
+    for idx in [np.arange(25), *(rng.integers(0, 25, 25) for _ in range(6))]:
+        sel = np.concatenate([rows[i] for i in idx])
+        assert m.auroc(idx) == pytest.approx(auroc(u[sel], err[sel]), abs=1e-12)
+        assert m.aurc(idx) == pytest.approx(aurc(u[sel], err[sel]), abs=1e-10)
+        assert m.ece("c", idx) == pytest.approx(
+            expected_calibration_error(conf[sel], ~err[sel]), abs=1e-12)
+    assert math.isnan(m.auroc(np.array([4, 4])))  # only the empty scan drawn
+    with pytest.raises(DataError, match="scan indices"):
+        ScanResampledMetrics(scan, 3, u, err)
