@@ -13,6 +13,7 @@ A sweep file (``SweepConfig``)::
     threads: 1          # torch threads per job
     jobs: 2             # jobs at once
     n_boot: 200         # bootstrap resamples of each evaluation
+    n_boot_single: 100  # ... of a run with one seed (-1 = n_boot)
     datasets:
       indoor: {domain: indoor, n_train: 240, n_val: 60, n_test: 60, n_shifted: 60}
     runs:
@@ -123,6 +124,9 @@ class SweepConfig:
     threads: int = 1
     jobs: int = 1
     n_boot: int = 200
+    # Bootstrap resamples for the evaluations of a run with a single seed (a scan bootstrap is
+    # then its only interval); -1 = n_boot.
+    n_boot_single: int = -1
     max_eval_scans: int = 0  # 0 = every scan of a split
     # Job order: "seed" = every run's seed 0 first, then seed 1, ... (a partial sweep has whole
     # rows); "run" = all seeds of a run before the next run.
@@ -134,6 +138,7 @@ class SweepConfig:
         check_range("threads", self.threads, 1)
         check_range("jobs", self.jobs, 1)
         check_range("n_boot", self.n_boot, 0)
+        check_range("n_boot_single", self.n_boot_single, -1)
         if self.order not in ("seed", "run"):
             raise ConfigError(f"order must be 'seed' or 'run', got {self.order!r}")
         names = [r.name for r in self.runs]
@@ -256,6 +261,13 @@ def _run(cmd: list[str], log: Path, threads: int) -> float:
     return time.monotonic() - t0
 
 
+def job_n_boot(cfg: SweepConfig, job: Job) -> int:
+    """Bootstrap resamples of ``job``'s evaluations (``n_boot_single`` for one-seed runs)."""
+    if len(job.run.seeds) == 1 and cfg.n_boot_single >= 0:
+        return cfg.n_boot_single
+    return cfg.n_boot
+
+
 def run_job(cfg: SweepConfig, job: Job) -> dict[str, Any]:
     """Train (or resume) and evaluate one job; writes and returns its result document."""
     from cue_core.checkpoint import load_checkpoint
@@ -281,16 +293,19 @@ def run_job(cfg: SweepConfig, job: Job) -> dict[str, Any]:
     meta = ck.meta
     params = int(sum(p.numel() for p in ck.net.parameters()))
     methods = job.run.evaluate or [ck.method]
+    n_boot = job_n_boot(cfg, job)
     evals: dict[str, dict[str, Any]] = {}
     for m in methods:
         for split in job.run.splits:
             ev_dir = job.dir / "eval" / f"{m}_{split}"
             res = ev_dir / "results.json"
+            if res.is_file() and n_boot > 0 and not json.loads(res.read_text()).get("ci"):
+                res.unlink()  # scored without the intervals this sweep now asks for
             if not res.is_file():
                 cmd = [py, "-m", "cue_core.evaluate", "--checkpoint", str(model),
                        "--data", str(job.data), "--split", split, "--method", m,
                        "--out", str(ev_dir), "--threads", str(cfg.threads),
-                       "--n-boot", str(cfg.n_boot), "--seed", str(job.seed)]
+                       "--n-boot", str(n_boot), "--seed", str(job.seed)]
                 if cfg.max_eval_scans:
                     cmd += ["--max-scans", str(cfg.max_eval_scans)]
                 t = _run(cmd, job.dir / "eval.log", cfg.threads)
@@ -483,15 +498,23 @@ def summarize(out: str | Path, order: Sequence[str] = ()) -> dict[str, Any]:
         ex["seeds"].append(doc["seed"])
         for m, by_split in doc["evals"].items():
             for s, d in by_split.items():
-                groups.setdefault((doc["run"], m, s), []).append(d.get("metrics") or {})
+                groups.setdefault((doc["run"], m, s), []).append(
+                    (d.get("metrics") or {}, d.get("ci") or {}))
     rank = {name: i for i, name in enumerate(order)}
     rows = []
-    for (run, m, s), mets in sorted(groups.items(),
-                                    key=lambda kv: (rank.get(kv[0][0], len(rank)), kv[0])):
+    for (run, m, s), evals in sorted(groups.items(),
+                                     key=lambda kv: (rank.get(kv[0][0], len(rank)), kv[0])):
+        mets = [d for d, _ in evals]
         keys = sorted({k for d in mets for k, v in d.items() if isinstance(v, (int, float))})
+        stats = {k: _stats([d.get(k) for d in mets]) for k in keys}
+        if len(evals) == 1:  # one seed: its scan-bootstrap interval, where it was computed
+            for k, ci in evals[0][1].items():
+                if k in stats and isinstance(ci, list) and len(ci) == 2 and \
+                        all(isinstance(v, (int, float)) and math.isfinite(v) for v in ci):
+                    stats[k]["ci"] = [float(ci[0]), float(ci[1])]
         rows.append({"run": run, "method": m, "split": s, "seeds": sorted(extra[run]["seeds"]),
                      "params": extra[run]["params"], "train_s": _stats(extra[run]["train_s"]),
-                     "metrics": {k: _stats([d.get(k) for d in mets]) for k in keys}})
+                     "metrics": stats})
     summary = {"format": "cue_sweep_summary", "rows": rows}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     (out / "summary.md").write_text(summary_markdown(summary))
@@ -503,6 +526,9 @@ def _cell(st: dict[str, Any] | None, digits: int = 3) -> str:
         return ""
     if st["n"] > 1:
         return f"{st['mean']:.{digits}f} ± {st['std']:.{digits}f}"
+    if "ci" in st:
+        lo, hi = st["ci"]
+        return f"{st['mean']:.{digits}f} [{lo:.{digits - 1}f}, {hi:.{digits - 1}f}]"
     return f"{st['mean']:.{digits}f}"
 
 
@@ -519,7 +545,11 @@ SHIFT_FEAT = ("fmr", "hit_ratio", "registration_ece", "auroc")
 
 
 def summary_markdown(summary: dict[str, Any]) -> str:
-    """Per (domain, task): one table, test and shifted side by side (mean ± std over seeds)."""
+    """Per (domain, task): one table, test and shifted side by side.
+
+    Cells are mean ± std over seeds; a one-seed row with bootstrap intervals shows the value
+    and its 95 % scan-bootstrap interval in brackets.
+    """
     lines: list[str] = []
     rows_all = summary["rows"]
     index = {(r["run"], r["method"], r["split"]): r for r in rows_all}

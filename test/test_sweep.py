@@ -31,7 +31,7 @@ def _sweep_file(tmp: Path, **extra_runs: dict) -> Path:
     save_yaml(tiny_config("se"), tmp / "se.yaml")
     save_yaml(tiny_config("cue"), tmp / "cue.yaml")
     doc = {
-        "out": str(tmp / "out"), "threads": 1, "jobs": 2, "n_boot": 0,
+        "out": str(tmp / "out"), "threads": 1, "jobs": 2, "n_boot": 0, "n_boot_single": 20,
         "datasets": {"tiny": {"domain": "outdoor", "n_train": 2, "n_val": 1, "n_test": 1,
                               "n_shifted": 1, "scans_per_scene": 2, "lidar": TINY_LIDAR,
                               "shifted_lidar": TINY_LIDAR}},
@@ -66,11 +66,15 @@ def test_sweep_runs_resumes_and_summarizes(tmp_path: Path,
     assert set(doc["evals"]) == {"cue"} and set(doc["evals"]["cue"]) == {"test", "test_shifted"}
     met = doc["evals"]["cue"]["test"]["metrics"]
     assert 0.0 <= met["miou"] <= 1.0 and met["seconds_per_cloud"] > 0
+    # one seed: scan-bootstrap intervals (n_boot_single); two seeds (se): none (n_boot 0)
+    lo, hi = doc["evals"]["cue"]["test"]["ci"]["miou"]
+    assert lo <= met["miou"] <= hi
     assert doc["params"] > 0 and doc["timing"]["train_s"] > 0
     # two-stage: the classifier is the se run's, so the predictions (and mIoU) are identical
     se_doc = json.loads((out / "results" / "se__s0.json").read_text())
     assert se_doc["evals"]["se"]["test"]["metrics"]["miou"] == pytest.approx(met["miou"])
     assert set(se_doc["evals"]) == {"se", "rg"}
+    assert not se_doc["evals"]["se"]["test"]["ci"]
 
     # resume: nothing left to do; a deleted result is rebuilt from the kept model (no training)
     capsys.readouterr()
@@ -100,8 +104,12 @@ def test_sweep_runs_resumes_and_summarizes(tmp_path: Path,
     rows = {(r["run"], r["method"], r["split"]): r for r in summary["rows"]}
     assert rows[("se", "se", "test")]["metrics"]["miou"]["n"] == 2
     assert rows[("cue_2stage", "cue", "test_shifted")]["metrics"]["miou"]["n"] == 1
+    assert "ci" in rows[("cue_2stage", "cue", "test")]["metrics"]["miou"]
+    assert "ci" not in rows[("se", "se", "test")]["metrics"]["miou"]
     md = (out / "summary.md").read_text()
     assert "### cue_2stage" in md and "shifted miou" in md and "| se | rg | 2 |" in md
+    one_seed = next(line for line in md.splitlines() if line.startswith("| cue_2stage | cue | 1 |"))
+    assert one_seed.count("[") >= 3  # value [low, high] cells
 
 
 def _recalibrate_old_map(cfg: SweepConfig, out: Path) -> None:

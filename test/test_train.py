@@ -191,3 +191,37 @@ def test_cli_trains_and_writes_outputs(scans, tmp_path, capsys):
     assert {"loss", "lr", "clouds_per_s", "step"} <= set(rec) and math.isfinite(rec["loss"])
     assert load_train_config(out / "config.yaml").optim.steps == 3
     assert main(["--config", str(tmp_path / "missing.yaml")]) == 2
+
+
+def test_recalibrate_refits_the_map_on_the_trained_on_data(scans, tmp_path, capsys):
+    from cue_core.calibration import IsotonicCalibrator
+    from cue_core.checkpoint import save_checkpoint
+    from cue_core.config import save_yaml
+
+    cfg = tiny_config("se", optim={"steps": 2})
+    out = tmp_path / "run"
+    Trainer(cfg, out, data_dir=scans, progress=False).run()
+    path = out / "model.pt"
+    ck = load_checkpoint(path)
+    fitted = ck.inference.calibrator
+    # as written by an earlier version: a map with one knot per block centre
+    old = IsotonicCalibrator([0.0, 1.0], [1.0, 0.0], knots="centres")
+    save_checkpoint(path, ck.net, method=ck.method, domain=ck.domain,
+                    class_names=ck.class_names, class_colors=ck.class_colors,
+                    input_fields=ck.input_fields, meta=ck.meta,
+                    inference=replace(ck.inference, calibrator=old, temperature=1.0))
+    cfg_path = tmp_path / "cfg.yaml"
+    save_yaml(cfg, cfg_path)  # data.dir unset: the dataset comes from the checkpoint's meta
+    assert main(["--config", str(cfg_path), "--out", str(out), "--recalibrate",
+                 "--no-progress"]) == 0
+    back = load_checkpoint(path)
+    assert back.inference.calibrator.knots == "block_ends"
+    np.testing.assert_array_equal(back.inference.calibrator.x, fitted.x)
+    assert back.inference.temperature == pytest.approx(ck.inference.temperature)
+    assert back.meta["step"] == ck.meta["step"] and back.meta["val"] == ck.meta["val"]
+    assert back.meta["recalibrated"]["command"].startswith("cue_core.train")
+    for k, v in ck.net.state_dict().items():
+        assert torch.equal(back.net.state_dict()[k], v), k
+    assert main(["--config", str(cfg_path), "--out", str(out), "--recalibrate",
+                 "--resume"]) == 2
+    assert "trains nothing" in capsys.readouterr().err

@@ -11,7 +11,8 @@
 out: runs/sweep
 threads: 1
 jobs: 2
-n_boot: 0            # spread over seeds instead (a 1.5M-point bootstrap costs ~100 s per evaluation here)
+n_boot: 0            # runs with several seeds: their spread over seeds is the interval
+n_boot_single: 100   # runs with one seed: a 95 % scan bootstrap (cue_core.metrics.ScanResampledMetrics)
 order: seed
 # Every dataset pins the reflectivities it was generated with (manifest format 1, before the
 # simulator's default became `distinct`; see docs/simulator.md, "Hardness").
@@ -247,6 +248,20 @@ runs:
     init_from: indoor_seg_se
     set: {model.rank: 3, method.two_stage: true, optim.steps: 0, optim.head_steps: 200,
           val_every: 100000}
+  - name: outdoor_seg_cue_plus_2stage_depth2
+    config: config/train/outdoor_segmentation_cue_plus.yaml
+    dataset: outdoor
+    seeds: [0]
+    init_from: outdoor_seg_se
+    set: {model.var_head_depth: 2, method.two_stage: true, optim.steps: 0,
+          optim.head_steps: 200, val_every: 100000}
+  - name: indoor_seg_cue_plus_2stage_depth2
+    config: config/train/indoor_segmentation_cue_plus.yaml
+    dataset: indoor
+    seeds: [0]
+    init_from: indoor_seg_se
+    set: {model.var_head_depth: 2, method.two_stage: true, optim.steps: 0,
+          optim.head_steps: 200, val_every: 100000}
   - name: outdoor_seg_cue_2stage_all_anchors
     config: config/train/outdoor_segmentation_cue.yaml
     dataset: outdoor
