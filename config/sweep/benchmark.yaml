@@ -251,14 +251,14 @@ runs:
   - name: outdoor_seg_cue_plus_2stage_depth2
     config: config/train/outdoor_segmentation_cue_plus.yaml
     dataset: outdoor
-    seeds: [0]
+    seeds: [0, 1, 2]
     init_from: outdoor_seg_se
     set: {model.var_head_depth: 2, method.two_stage: true, optim.steps: 0,
           optim.head_steps: 200, val_every: 100000}
   - name: indoor_seg_cue_plus_2stage_depth2
     config: config/train/indoor_segmentation_cue_plus.yaml
     dataset: indoor
-    seeds: [0]
+    seeds: [0, 1, 2]
     init_from: indoor_seg_se
     set: {model.var_head_depth: 2, method.two_stage: true, optim.steps: 0,
           optim.head_steps: 200, val_every: 100000}
