@@ -36,7 +36,7 @@ __all__ = [
 
 CALIBRATION_FORMAT = "cue_calibration"
 CALIBRATION_VERSION = 1
-#: How a map's knots were placed (see :class:`IsotonicCalibrator`).
+#: How a map's knots were placed (see :class:`IsotonicCalibrator`); the first is this version's.
 KNOT_KINDS = ("block_ends", "centres")
 
 

@@ -409,8 +409,10 @@ def _map_is_current(model: Path) -> bool:
     """Whether ``model``'s confidence map was fitted by this version (or it has none)."""
     from cue_core.checkpoint import load_checkpoint
 
+    from cue_core.calibration import KNOT_KINDS
+
     cal = load_checkpoint(model).inference.calibrator
-    return cal is None or cal.knots == "block_ends"
+    return cal is None or cal.knots == KNOT_KINDS[0]
 
 
 def recalibrate_job(cfg: SweepConfig, job: Job) -> dict[str, Any] | None:
@@ -455,15 +457,19 @@ def recalibrate_sweep(cfg: SweepConfig, only: Sequence[str] = ()) -> int:
     print(f"[sweep] recalibrate {len(jobs)} finished jobs, {cfg.jobs} at once x "
           f"{cfg.threads} threads", flush=True)
     failed = 0
+
+    def timed(job: Job) -> tuple[dict[str, Any] | None, float]:
+        t0 = time.monotonic()
+        return recalibrate_job(cfg, job), time.monotonic() - t0
+
     with ThreadPoolExecutor(max_workers=cfg.jobs) as pool:
-        futures = {pool.submit(recalibrate_job, cfg, j): (j, time.monotonic()) for j in jobs}
+        futures = {pool.submit(timed, j): j for j in jobs}
         for k, fut in enumerate(as_completed(futures), 1):
-            j, t0 = futures[fut]
+            j = futures[fut]
             try:
-                doc = fut.result()
-                print(f"[sweep] [{k}/{len(jobs)}] recalibrated {j.key} in "
-                      f"{time.monotonic() - t0:.0f} s: {_headline(doc) if doc else 'no result'}",
-                      flush=True)
+                doc, seconds = fut.result()
+                print(f"[sweep] [{k}/{len(jobs)}] recalibrated {j.key} in {seconds:.0f} s: "
+                      f"{_headline(doc) if doc else 'no result'}", flush=True)
             except Exception as err:  # noqa: BLE001 - one failed job must not stop the others
                 failed += 1
                 print(f"[sweep] [{k}/{len(jobs)}] FAILED {j.key}: {err}", flush=True)

@@ -78,8 +78,8 @@ from cue_core.voxel import voxelize
 __all__ = [
     "DataConfig", "RegionNoiseConfig", "MethodSection", "OptimConfig", "AugmentConfig",
     "CEMConfig", "TrainConfig", "Cloud", "PairSample", "SegInput", "Trainer", "TrainResult",
-    "load_train_config", "train", "recalibrate", "main", "point_features", "voxel_labels", "region_noise_mask",
-    "prepare_scan", "segmentation_input", "feature_input", "DistInfo",
+    "load_train_config", "train", "recalibrate", "main", "point_features", "voxel_labels",
+    "region_noise_mask", "prepare_scan", "segmentation_input", "feature_input", "DistInfo",
 ]
 
 
