@@ -143,7 +143,7 @@ class IsotonicCalibrator:
     n_fit: int = 0
     #: Where :meth:`fit` put the knots: "block_ends" (this version); "centres" marks a map
     #: read from a file of an earlier version (one knot per PAV block centre): refit it.
-    knots: str = "block_ends"
+    knots: str = KNOT_KINDS[0]
 
     def __post_init__(self) -> None:
         self.x = np.asarray(self.x, dtype=np.float64).ravel()

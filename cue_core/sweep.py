@@ -299,9 +299,10 @@ def run_job(cfg: SweepConfig, job: Job) -> dict[str, Any]:
         for split in job.run.splits:
             ev_dir = job.dir / "eval" / f"{m}_{split}"
             res = ev_dir / "results.json"
-            if res.is_file() and n_boot > 0 and not json.loads(res.read_text()).get("ci"):
-                res.unlink()  # scored without the intervals this sweep now asks for
-            if not res.is_file():
+            scored = json.loads(res.read_text()) if res.is_file() else None
+            if scored is not None and n_boot > 0 and not scored.get("ci"):
+                scored = None  # scored without the intervals this sweep now asks for
+            if scored is None:
                 cmd = [py, "-m", "cue_core.evaluate", "--checkpoint", str(model),
                        "--data", str(job.data), "--split", split, "--method", m,
                        "--out", str(ev_dir), "--threads", str(cfg.threads),
@@ -311,7 +312,8 @@ def run_job(cfg: SweepConfig, job: Job) -> dict[str, Any]:
                 t = _run(cmd, job.dir / "eval.log", cfg.threads)
                 timing[f"eval_{m}_{split}_s"] = t
                 timing_file.write_text(json.dumps(timing))
-            evals.setdefault(m, {})[split] = json.loads(res.read_text())
+                scored = json.loads(res.read_text())
+            evals.setdefault(m, {})[split] = scored
     doc = {
         "run": job.run.name, "seed": job.seed, "config": job.run.config or None,
         "checkpoint": str(model), "set": job.run.set,
@@ -405,40 +407,29 @@ def run_sweep(cfg: SweepConfig, only: Sequence[str] = ()) -> int:
     return len(failed)
 
 
-def _map_is_current(model: Path) -> bool:
-    """Whether ``model``'s confidence map was fitted by this version (or it has none)."""
-    from cue_core.checkpoint import load_checkpoint
-
-    from cue_core.calibration import KNOT_KINDS
-
-    cal = load_checkpoint(model).inference.calibrator
-    return cal is None or cal.knots == KNOT_KINDS[0]
-
-
 def recalibrate_job(cfg: SweepConfig, job: Job) -> dict[str, Any] | None:
     """Refit one finished job's confidence map and re-score the methods that use it.
 
     A trained job's ``model.pt`` gets a new temperature and map (``cue_core.train
-    --recalibrate``); an evaluated file (``checkpoint:`` runs, e.g. shipped models) is not
-    touched (re-ship it), only re-scored. The checkpoint's own method is the one that reads
-    its map, so only its evaluations are redone; then the result document is rewritten.
+    --recalibrate``) when an earlier version fitted its map; an evaluated file (``checkpoint:``
+    runs, e.g. shipped models) is not touched (re-ship it), only re-scored. The checkpoint's own
+    method is the one that reads its map, so only its evaluations older than the model are
+    redone; then the result document is rewritten.
     Returns None when the job has no result yet (nothing to redo: ``run`` does it all).
     """
-    if not job.result.is_file():
-        return None
-    py = sys.executable
-    if job.run.checkpoint:
-        model = Path(job.run.checkpoint)
-    else:
-        model = job.dir / "model.pt"
-        if not _map_is_current(model):
-            cmd = [py, "-m", "cue_core.train", "--config", str(job.dir / "config.yaml"),
-                   "--out", str(job.dir), "--data", str(job.data), "--threads",
-                   str(cfg.threads), "--no-progress", "--recalibrate"]
-            _run(cmd, job.dir / "train.log", cfg.threads)
+    from cue_core.calibration import KNOT_KINDS
     from cue_core.checkpoint import load_checkpoint
 
-    own = load_checkpoint(model).method
+    if not job.result.is_file():
+        return None
+    model = Path(job.run.checkpoint) if job.run.checkpoint else job.dir / "model.pt"
+    ck = load_checkpoint(model)
+    own, cal = ck.method, ck.inference.calibrator
+    if not job.run.checkpoint and cal is not None and cal.knots != KNOT_KINDS[0]:
+        cmd = [sys.executable, "-m", "cue_core.train", "--config", str(job.dir / "config.yaml"),
+               "--out", str(job.dir), "--data", str(job.data), "--threads", str(cfg.threads),
+               "--no-progress", "--recalibrate"]
+        _run(cmd, job.dir / "train.log", cfg.threads)
     stamp = model.stat().st_mtime
     for split in job.run.splits:
         res = job.dir / "eval" / f"{own}_{split}" / "results.json"

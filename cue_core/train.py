@@ -1315,10 +1315,9 @@ def recalibrate(
     meta["calibration"] = calib
     meta["recalibrated"] = {"git_hash": git_hash(), "time": time.strftime("%Y-%m-%d %H:%M:%S"),
                             "command": command}
-    inference = replace(trainer.inference, aux_head=trainer.aux)
     save_checkpoint(path, trainer.net, method=ck.method, domain=ck.domain,
                     class_names=ck.class_names, class_colors=ck.class_colors,
-                    input_fields=ck.input_fields, inference=inference,
+                    input_fields=ck.input_fields, inference=trainer._checkpoint_obj().inference,
                     meta=json.loads(json.dumps(meta, default=str)))
     return calib
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 
@@ -22,7 +21,7 @@ from cue_core.sweep import (
     summarize,
     training_config,
 )
-from train_helpers import tiny_config
+from train_helpers import tiny_config, write_old_map
 
 TINY_LIDAR = {"beams": 16, "azimuth_steps": 256}
 
@@ -116,17 +115,12 @@ def _recalibrate_old_map(cfg: SweepConfig, out: Path) -> None:
     """`sweep recalibrate` refits a map of an earlier version and re-scores only its method."""
     import torch
 
-    from cue_core.calibration import IsotonicCalibrator
-    from cue_core.checkpoint import load_checkpoint, save_checkpoint
+    from cue_core.checkpoint import load_checkpoint
 
     path = out / "cue_2stage" / "s0" / "model.pt"
     ck = load_checkpoint(path)
     new = ck.inference.calibrator
-    old = IsotonicCalibrator([0.0, 1.0], [1.0, 0.0], knots="centres")  # an earlier fit's map
-    save_checkpoint(path, ck.net, method=ck.method, domain=ck.domain,
-                    class_names=ck.class_names, class_colors=ck.class_colors,
-                    input_fields=ck.input_fields, meta=ck.meta,
-                    inference=dataclasses.replace(ck.inference, calibrator=old))
+    write_old_map(path)  # an earlier fit's map
     cue_eval = out / "cue_2stage" / "s0" / "eval" / "cue_test" / "results.json"
     se_eval = out / "se" / "s0" / "eval" / "se_test" / "results.json"
     se_model = out / "se" / "s0" / "model.pt"

@@ -27,7 +27,7 @@ from cue_core.train import (
     main,
     voxel_labels,
 )
-from train_helpers import tiny_config, tiny_scans
+from train_helpers import tiny_config, tiny_scans, write_old_map
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config" / "train"
 
@@ -194,8 +194,6 @@ def test_cli_trains_and_writes_outputs(scans, tmp_path, capsys):
 
 
 def test_recalibrate_refits_the_map_on_the_trained_on_data(scans, tmp_path, capsys):
-    from cue_core.calibration import IsotonicCalibrator
-    from cue_core.checkpoint import save_checkpoint
     from cue_core.config import save_yaml
 
     cfg = tiny_config("se", optim={"steps": 2})
@@ -204,12 +202,7 @@ def test_recalibrate_refits_the_map_on_the_trained_on_data(scans, tmp_path, caps
     path = out / "model.pt"
     ck = load_checkpoint(path)
     fitted = ck.inference.calibrator
-    # as written by an earlier version: a map with one knot per block centre
-    old = IsotonicCalibrator([0.0, 1.0], [1.0, 0.0], knots="centres")
-    save_checkpoint(path, ck.net, method=ck.method, domain=ck.domain,
-                    class_names=ck.class_names, class_colors=ck.class_colors,
-                    input_fields=ck.input_fields, meta=ck.meta,
-                    inference=replace(ck.inference, calibrator=old, temperature=1.0))
+    write_old_map(path, temperature=1.0)  # as written by an earlier version
     cfg_path = tmp_path / "cfg.yaml"
     save_yaml(cfg, cfg_path)  # data.dir unset: the dataset comes from the checkpoint's meta
     assert main(["--config", str(cfg_path), "--out", str(out), "--recalibrate",

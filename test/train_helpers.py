@@ -70,3 +70,21 @@ def tiny_config(method_name: str, task: str = "segmentation", domain: str = "out
         else:
             doc[key] = value
     return from_dict(TrainConfig, doc)
+
+
+def write_old_map(path: Path, **inference: object) -> None:
+    """Rewrite checkpoint ``path`` with a map of an earlier version (one knot per block centre).
+
+    ``inference``: further InferenceState fields to replace (e.g. ``temperature``).
+    """
+    from dataclasses import replace
+
+    from cue_core.calibration import IsotonicCalibrator
+    from cue_core.checkpoint import load_checkpoint, save_checkpoint
+
+    ck = load_checkpoint(path)
+    old = IsotonicCalibrator([0.0, 1.0], [1.0, 0.0], knots="centres")
+    save_checkpoint(path, ck.net, method=ck.method, domain=ck.domain,
+                    class_names=ck.class_names, class_colors=ck.class_colors,
+                    input_fields=ck.input_fields, meta=ck.meta,
+                    inference=replace(ck.inference, calibrator=old, **inference))
