@@ -78,6 +78,9 @@ def save_checkpoint(
 ) -> Path:
     """Write ``net`` and its metadata to ``path`` (``half``: fp16 weights, for shipping).
 
+    ``input_fields`` must be ``net.cfg.input_fields()`` (stored so readers need not parse the
+    model config to know what a cloud must carry).
+
     ``base``: a checkpoint file in the same directory (e.g. the ``se`` model whose frozen
     backbone a two-stage CUE model shares). Only the tensors that differ from it are stored,
     with the base's name and SHA-256; :func:`load_checkpoint` completes them from the base.
@@ -90,6 +93,9 @@ def save_checkpoint(
     if spec.heads != net.cfg.heads:
         raise ConfigError(f"method {method!r} needs heads {spec.heads!r}, network has "
                           f"{net.cfg.heads!r}")
+    if list(input_fields) != net.cfg.input_fields():
+        raise ConfigError(f"input_fields {list(input_fields)} differ from what the network "
+                          f"reads: {net.cfg.input_fields()}")
     inference = inference or InferenceState()
     state = {k: (v.half() if half and v.is_floating_point() else v).detach().cpu()
              for k, v in net.state_dict().items()}

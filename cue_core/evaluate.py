@@ -32,6 +32,7 @@ import torch
 
 from cue_core.checkpoint import Checkpoint, load_checkpoint
 from cue_core.errors import ConfigError, CueError, DataError
+from cue_core.inputs import point_features
 from cue_core.methods import InferenceState, get_method, predict
 from cue_core.metrics import (
     ConfusionMatrix,
@@ -98,8 +99,9 @@ def evaluate_segmentation(
 
     Args:
         pipeline: a :class:`cue_core.pipeline.SegmentationPipeline`.
-        scans: objects with ``xyz`` (N, 3) (NaN allowed), ``intensity`` (N,) or None and
-            ``label`` (N,) (255 = ignore), e.g. :class:`cue_core.sim.Scan`.
+        scans: objects with ``xyz`` (N, 3) (NaN allowed), ``intensity`` (N,) or None,
+            optionally ``rgb`` (N, 3), and ``label`` (N,) (255 = ignore), e.g.
+            :class:`cue_core.sim.Scan`.
         n_boot: bootstrap resamples over scans (0 = no intervals).
         seed: bootstrap seed.
     """
@@ -114,11 +116,11 @@ def evaluate_segmentation(
     us, cs, ns, oks, sid, cms, missed = [], [], [], [], [], [], []
     seconds = []
     for k, scan in enumerate(scans):
-        inten = getattr(scan, "intensity", None)
-        if pipeline.checkpoint.model.in_channels < 2:
-            inten = None
+        fields = pipeline.checkpoint.model.input_fields()
+        inten = getattr(scan, "intensity", None) if "intensity" in fields else None
+        rgb = getattr(scan, "rgb", None) if "rgb" in fields else None
         t0 = time.perf_counter()
-        res = pipeline.run(np.asarray(scan.xyz), inten, keep_probs=True)
+        res = pipeline.run(np.asarray(scan.xyz), inten, keep_probs=True, rgb=rgb)
         seconds.append(time.perf_counter() - t0)
         label = np.asarray(scan.label).astype(np.int64)
         pred = res.label.astype(np.int64)
@@ -213,13 +215,12 @@ def feature_outputs(
 
     Non-finite points are dropped before voxelising (as the pipeline does).
     """
-    from cue_core.train import point_features
-
     xyz = np.asarray(xyz, np.float32)
     valid = np.isfinite(xyz).all(axis=1)
     pts = np.ascontiguousarray(xyz[valid])
     inten = None if intensity is None else np.asarray(intensity)[valid]
-    feats = torch.from_numpy(point_features(in_channels, inten, len(pts)))
+    feats = torch.from_numpy(point_features(["intensity"] if in_channels >= 2 else [], len(pts),
+                                            inten))
     pts_t = torch.from_numpy(pts)
     vox = voxelize(pts_t, voxel_size, feats)
     x = SparseTensor(vox.coords.to(device), vox.feats.to(device))

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +18,9 @@ import torch
 
 from cue_core.checkpoint import Checkpoint, load_checkpoint
 from cue_core.config import check_range
-from cue_core.errors import ConfigError, DataError
+from cue_core.errors import ConfigError, DataError, PointCloudError
+from cue_core.inputs import point_features
+from cue_core.pointcloud import pack_rgb, unpack_rgb
 from cue_core.methods import InferenceState, MethodOutput, get_method, predict
 from cue_core.model.sparse import SparseTensor
 from cue_core.voxel import COORD_LIMIT, voxelize
@@ -29,6 +32,9 @@ __all__ = [
     "NO_LABEL",
     "uncertainty_colors",
     "pack_rgb",
+    "unpack_rgb",
+    "cloud_inputs",
+    "MissingInputField",
     "output_fields",
 ]
 
@@ -141,17 +147,12 @@ class SegmentationPipeline:
         """Names of the label ids 0..C-1."""
         return self.checkpoint.class_names
 
-    def input_features(self, xyz: np.ndarray, intensity: np.ndarray | None) -> np.ndarray:
-        """Per-point network input (N, in_channels): ones, then scaled intensity if used."""
-        n = xyz.shape[0]
-        feats = [np.ones((n, 1), np.float32)]
-        if self.checkpoint.model.in_channels >= 2:
-            if intensity is None:
-                raise DataError("this model reads intensity but the cloud has none")
-            inten = np.nan_to_num(np.asarray(intensity, np.float32), nan=0.0, posinf=0.0,
-                                  neginf=0.0) / self.config.intensity_scale
-            feats.append(np.clip(inten, 0.0, None)[:, None])
-        return np.concatenate(feats, axis=1)
+    def input_features(self, xyz: np.ndarray, intensity: np.ndarray | None,
+                       rgb: np.ndarray | None = None) -> np.ndarray:
+        """Per-point network input (N, in_channels): ones, then the fields the model reads
+        (intensity divided by ``intensity_scale``; see :mod:`cue_core.inputs`)."""
+        return point_features(self.checkpoint.model.input_fields(), xyz.shape[0], intensity,
+                              rgb, self.config.intensity_scale)
 
     def valid_mask(self, xyz: np.ndarray) -> np.ndarray:
         """(N,) bool: finite coordinates on the voxel grid (and within ``max_range`` if set).
@@ -168,6 +169,7 @@ class SegmentationPipeline:
 
     def run(
         self, xyz: np.ndarray, intensity: np.ndarray | None = None, *, keep_probs: bool = False,
+        rgb: np.ndarray | None = None,
     ) -> SegmentationResult:
         """Label every point of one cloud.
 
@@ -175,6 +177,7 @@ class SegmentationPipeline:
             xyz: (N, 3) float coordinates in the sensor frame (NaN/inf allowed: no label).
             intensity: (N,) float or None.
             keep_probs: also return class probabilities of labelled points.
+            rgb: (N, 3) colour in [0, 1] or None (read if the model uses it).
 
         Raises:
             DataError: more than ``max_points`` points, or a wrongly shaped input.
@@ -194,8 +197,9 @@ class SegmentationPipeline:
         if n_valid < self.config.min_points or n_valid == 0:
             return SegmentationResult(label, uncertainty, confidence, valid & False, None, 0)
         inten = None if intensity is None else np.asarray(intensity)[valid]
+        colour = None if rgb is None else np.asarray(rgb).reshape(n, 3)[valid]
         pts = np.ascontiguousarray(xyz[valid], dtype=np.float32)
-        out, num_voxels = self.run_voxels(pts, inten)
+        out, num_voxels = self.run_voxels(pts, inten, colour)
         label[valid] = out["label"].astype(np.uint16)
         uncertainty[valid] = out["uncertainty"]
         confidence[valid] = out["confidence"]
@@ -204,7 +208,7 @@ class SegmentationPipeline:
         return SegmentationResult(label, uncertainty, confidence, valid, probs, num_voxels)
 
     def run_voxels(
-        self, xyz: np.ndarray, intensity: np.ndarray | None,
+        self, xyz: np.ndarray, intensity: np.ndarray | None, rgb: np.ndarray | None = None,
     ) -> tuple[dict[str, np.ndarray], int]:
         """Network + method on finite points (N, 3).
 
@@ -212,7 +216,7 @@ class SegmentationPipeline:
             per-point arrays ``label`` (N,), ``uncertainty`` (N,), ``confidence`` (N,),
             ``probs`` (N, C), and the number of voxels.
         """
-        feats = torch.from_numpy(self.input_features(xyz, intensity))
+        feats = torch.from_numpy(self.input_features(xyz, intensity, rgb))
         with torch.inference_mode():
             vox = voxelize(torch.from_numpy(xyz), self.voxel_size, feats)
             x = SparseTensor(vox.coords.to(self.device), vox.feats.to(self.device))
@@ -245,11 +249,42 @@ def uncertainty_colors(
     return rgb.astype(np.uint8)
 
 
-def pack_rgb(rgb: np.ndarray) -> np.ndarray:
-    """(N, 3) uint8 -> (N,) float32 holding 0x00RRGGBB, the ``rgb`` field RViz reads."""
-    rgb = np.asarray(rgb, np.uint32)
-    packed = (rgb[:, 0] << 16) | (rgb[:, 1] << 8) | rgb[:, 2]
-    return packed.astype(np.uint32).view(np.float32)
+class MissingInputField(DataError):
+    """The model reads a per-point field the cloud does not have (``field``: its name)."""
+
+    def __init__(self, kind: str, field: str, names: Sequence[str], why: str = "") -> None:
+        super().__init__(f"the model reads {kind} but the cloud has no field {field!r} "
+                         f"(fields: {list(names)})" if not why else
+                         f"the model reads {kind} but field {field!r} is unusable: {why}")
+        self.kind = kind
+        self.field = field
+
+
+def cloud_inputs(
+    points: np.ndarray, model_fields: Sequence[str], intensity_field: str = "intensity",
+    rgb_field: str = "rgb",
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(intensity (N,) or None, rgb (N, 3) or None) of a structured cloud, read only where the
+    model reads them (``model_fields``: ``ModelConfig.input_fields()``).
+
+    Raises:
+        MissingInputField: a field the model reads is missing (its ``kind`` names which).
+    """
+    names = points.dtype.names or ()
+    inten = rgb = None
+    if "intensity" in model_fields:
+        if intensity_field not in names:
+            raise MissingInputField("intensity", intensity_field, names)
+        with np.errstate(over="ignore", invalid="ignore"):
+            inten = points[intensity_field].astype(np.float32)
+    if "rgb" in model_fields:
+        if rgb_field not in names:
+            raise MissingInputField("rgb", rgb_field, names)
+        try:
+            rgb = unpack_rgb(points[rgb_field])
+        except PointCloudError as err:
+            raise MissingInputField("rgb", rgb_field, names, str(err)) from err
+    return inten, rgb
 
 
 def output_fields(

@@ -37,6 +37,8 @@ __all__ = [
     "DATATYPES",
     "MessageTypes",
     "rosbags_types",
+    "pack_rgb",
+    "unpack_rgb",
     "dtype_from_fields",
     "fields_from_dtype",
     "validate_cloud",
@@ -672,3 +674,27 @@ def append_fields(cloud: Any, arrays: Mapping[str, np.ndarray], *, types: Messag
         types, cloud.header, fields, buffer, height, width, new_step, big,
         bool(cloud.is_dense),
     )
+
+
+def pack_rgb(rgb: np.ndarray) -> np.ndarray:
+    """(N, 3) uint8 -> (N,) float32 holding 0x00RRGGBB, the ``rgb`` field RViz reads."""
+    rgb = np.asarray(rgb, np.uint32)
+    packed = (rgb[:, 0] << 16) | (rgb[:, 1] << 8) | rgb[:, 2]
+    return packed.astype(np.uint32).view(np.float32)
+
+
+def unpack_rgb(values: np.ndarray) -> np.ndarray:
+    """A packed ``rgb`` / ``rgba`` field (N,) -> (N, 3) float32 colour in [0, 1].
+
+    ``values``: float32 holding 0x00RRGGBB (the PCL / RViz convention, as :func:`pack_rgb`
+    writes) or uint32 / int32 holding the same bits (alpha in the top byte is ignored).
+    """
+    v = np.asarray(values)
+    if v.dtype.kind == "f" and v.dtype.itemsize == 4:
+        bits = v.astype(np.float32).view(np.uint32)
+    elif v.dtype.kind in "ui" and v.dtype.itemsize == 4:
+        bits = v.astype(np.uint32)
+    else:
+        raise PointCloudError(f"a packed rgb field is float32 or uint32, got {v.dtype}")
+    rgb = np.stack([(bits >> 16) & 255, (bits >> 8) & 255, bits & 255], axis=1)
+    return rgb.astype(np.float32) / np.float32(255.0)

@@ -57,6 +57,7 @@ from cue_core.config import check_range, load_yaml, save_yaml, to_dict
 from cue_core.contrastive import ContrastiveConfig, hardest_contrastive_loss
 from cue_core.data.classes import IGNORE_LABEL, label_set
 from cue_core.errors import ConfigError, CueError, DataError
+from cue_core.inputs import point_features
 from cue_core.methods import (
     InferenceState,
     MethodConfig,
@@ -78,7 +79,7 @@ from cue_core.voxel import voxelize
 __all__ = [
     "DataConfig", "RegionNoiseConfig", "MethodSection", "OptimConfig", "AugmentConfig",
     "CEMConfig", "TrainConfig", "Cloud", "PairSample", "SegInput", "Trainer", "TrainResult",
-    "load_train_config", "train", "recalibrate", "main", "point_features", "voxel_labels",
+    "load_train_config", "train", "recalibrate", "main", "voxel_labels",
     "region_noise_mask", "prepare_scan", "segmentation_input", "feature_input", "DistInfo",
 ]
 
@@ -345,12 +346,18 @@ class Cloud:
         intensity: (N,) float32 or None.
         label: (N,) int64 labels (255 = ignore); for pairs may be all ignore.
         up: (3,) unit world z axis in the sensor frame (gravity up), or None (= sensor z).
+        rgb: (N, 3) float32 colour in [0, 1] or None.
     """
 
     xyz: np.ndarray
     intensity: np.ndarray | None
     label: np.ndarray
     up: np.ndarray | None = None
+    rgb: np.ndarray | None = None
+
+    def features(self, model: ModelConfig) -> np.ndarray:
+        """The network input of this cloud for ``model`` (:func:`cue_core.inputs.point_features`)."""
+        return point_features(model.input_fields(), len(self.xyz), self.intensity, self.rgb)
 
 
 @dataclass
@@ -360,22 +367,6 @@ class PairSample:
     source: Cloud
     target: Cloud
     pose: np.ndarray
-
-
-def point_features(in_channels: int, intensity: np.ndarray | None, n: int) -> np.ndarray:
-    """Per-point network input (N, in_channels): ones, then intensity (NaN -> 0, clipped >= 0).
-
-    Exactly what :meth:`cue_core.pipeline.SegmentationPipeline.input_features` feeds (with
-    ``intensity_scale = 1``).
-    """
-    feats = [np.ones((n, 1), np.float32)]
-    if in_channels >= 2:
-        if intensity is None:
-            raise DataError("this model reads intensity but the cloud has none")
-        inten = np.nan_to_num(np.asarray(intensity, np.float32), nan=0.0, posinf=0.0,
-                              neginf=0.0)
-        feats.append(np.clip(inten, 0.0, None)[:, None])
-    return np.concatenate(feats, axis=1)
 
 
 def voxel_labels(label: Tensor, inverse: Tensor, num_voxels: int, num_classes: int) -> Tensor:
@@ -414,13 +405,15 @@ def prepare_scan(scan: Any) -> Cloud:
     """A :class:`cue_core.sim.Scan` -> :class:`Cloud` (rows with non-finite xyz dropped)."""
     valid = np.isfinite(scan.xyz).all(axis=1)
     inten = None if scan.intensity is None else np.asarray(scan.intensity, np.float32)[valid]
+    rgb = getattr(scan, "rgb", None)
+    rgb = None if rgb is None else np.asarray(rgb, np.float32)[valid]
     up = None
     pose = getattr(scan, "pose", None)
     if pose is not None and np.all(np.isfinite(pose)):
         up = np.asarray(pose, np.float64)[:3, :3].T @ np.array([0.0, 0.0, 1.0])
         up = up / np.linalg.norm(up)
     return Cloud(np.ascontiguousarray(scan.xyz[valid], np.float32), inten,
-                 np.asarray(scan.label, np.int64)[valid], up)
+                 np.asarray(scan.label, np.int64)[valid], up, rgb)
 
 
 def _axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -446,7 +439,7 @@ def _subsample(cloud: Cloud, max_points: int, rng: np.random.Generator) -> Cloud
         return cloud
     keep = np.sort(rng.choice(len(cloud.xyz), max_points, replace=False))
     return Cloud(cloud.xyz[keep], None if cloud.intensity is None else cloud.intensity[keep],
-                 cloud.label[keep], cloud.up)
+                 cloud.label[keep], cloud.up, None if cloud.rgb is None else cloud.rgb[keep])
 
 
 @dataclass
@@ -481,7 +474,7 @@ def segmentation_input(
     """Voxelise clouds into one batch (batch index = position in ``clouds``)."""
     xyz = torch.from_numpy(np.concatenate([c.xyz for c in clouds]))
     feats = torch.from_numpy(np.concatenate(
-        [point_features(model.in_channels, c.intensity, len(c.xyz)) for c in clouds]))
+        [c.features(model) for c in clouds]))
     batch = torch.cat([torch.full((len(c.xyz),), i, dtype=torch.long)
                        for i, c in enumerate(clouds)])
     label = torch.from_numpy(np.concatenate([c.label for c in clouds]))
@@ -511,7 +504,7 @@ def feature_input(pairs: Sequence[PairSample], model: ModelConfig,
     clouds = [c for p in pairs for c in (p.source, p.target)]
     xyz = torch.from_numpy(np.concatenate([c.xyz for c in clouds]))
     feats = torch.from_numpy(np.concatenate(
-        [point_features(model.in_channels, c.intensity, len(c.xyz)) for c in clouds]))
+        [c.features(model) for c in clouds]))
     batch = torch.cat([torch.full((len(c.xyz),), i, dtype=torch.long)
                        for i, c in enumerate(clouds)])
     vox = voxelize(xyz, model.voxel_size, feats, batch)
@@ -996,7 +989,7 @@ class Trainer:
                           input_fields=self._input_fields(), inference=inference, meta={})
 
     def _input_fields(self) -> list[str]:
-        return ["intensity"] if self.cfg.model.in_channels >= 2 else []
+        return self.cfg.model.input_fields()
 
     def _save_model(self, path: Path, step: int, extra: dict[str, Any] | None = None) -> Path:
         ck = self._checkpoint_obj()
@@ -1064,7 +1057,7 @@ class Trainer:
             pipe = self._pipeline()
             cm = ConfusionMatrix(self.labels.num_classes)
             for c in items:
-                res = pipe.run(c.xyz, c.intensity)
+                res = pipe.run(c.xyz, c.intensity, rgb=c.rgb)
                 cm.update(res.label.astype(np.int64), c.label)
             m, iou = cm.compute()
             total = cm.matrix.sum() + cm.missed.sum()
@@ -1110,8 +1103,7 @@ class Trainer:
             if self.name in ("se", "temp_scaling"):
                 logits, labels = [], []
                 for c in items:
-                    feats = torch.from_numpy(point_features(self.cfg.model.in_channels,
-                                                            c.intensity, len(c.xyz)))
+                    feats = torch.from_numpy(c.features(self.cfg.model))
                     vox = voxelize(torch.from_numpy(c.xyz), self.cfg.model.voxel_size, feats)
                     self.net.eval()
                     out = self.net(SparseTensor(vox.coords.to(self.device),
@@ -1127,7 +1119,7 @@ class Trainer:
             pipe = self._pipeline()
             us, oks = [], []
             for c in items:
-                res = pipe.run(c.xyz, c.intensity)
+                res = pipe.run(c.xyz, c.intensity, rgb=c.rgb)
                 keep = res.valid & (c.label != IGNORE_LABEL)
                 us.append(res.uncertainty[keep])
                 oks.append(res.label[keep].astype(np.int64) == c.label[keep])

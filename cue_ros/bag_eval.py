@@ -299,7 +299,9 @@ def label_cloud(msg: Any, pipeline: Any, opts: Any, types: Any) -> tuple[Any, An
     import numpy as np
 
     from cue_core.errors import DataError, PointCloudError
-    from cue_core.pipeline import SegmentationResult, output_fields
+    from cue_core.pipeline import (
+        MissingInputField, SegmentationResult, cloud_inputs, output_fields,
+    )
     from cue_core.pointcloud import append_fields, read_points
 
     try:
@@ -329,19 +331,19 @@ def label_cloud(msg: Any, pipeline: Any, opts: Any, types: Any) -> tuple[Any, An
     if clash:
         raise Rejected("dropped_field_conflict", f"input already has field(s) {clash}")
     use_rgb = opts.publish_rgb and "rgb" not in taken
-    needs_intensity = pipeline.checkpoint.model.in_channels >= 2
-    if n and needs_intensity and opts.intensity_field not in names:
-        raise Rejected("dropped_no_intensity", f"the model reads intensity but the cloud has no "
-                       f"field {opts.intensity_field!r} (fields: {list(names)})")
+    try:
+        inten, rgb = (cloud_inputs(points, pipeline.checkpoint.model.input_fields(),
+                                   opts.intensity_field, opts.rgb_field) if n else (None, None))
+    except MissingInputField as err:
+        raise Rejected(f"dropped_no_{err.kind}", str(err)) from err
     if n == 0:
         result = SegmentationResult(np.full(0, 255, np.uint16), np.full(0, np.nan, np.float32),
                                     np.zeros(0, np.float32), np.zeros(0, bool))
     else:
         with np.errstate(over="ignore", invalid="ignore"):
             xyz = np.stack([points[a].astype(np.float32) for a in axes], axis=1)
-            inten = points[opts.intensity_field].astype(np.float32) if needs_intensity else None
         try:
-            result = pipeline.run(xyz, inten)
+            result = pipeline.run(xyz, inten, rgb=rgb)
         except DataError as err:
             raise Rejected("dropped_pipeline_error", f"cloud refused by the pipeline: "
                            f"{err}") from err

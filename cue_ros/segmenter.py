@@ -60,9 +60,11 @@ from cue_core.config import check_range, from_dict
 from cue_core.errors import ConfigError, CueError, DataError, PointCloudError
 from cue_core.methods import SEGMENTATION_METHODS
 from cue_core.pipeline import (
+    MissingInputField,
     PipelineConfig,
     SegmentationPipeline,
     SegmentationResult,
+    cloud_inputs,
     output_fields,
 )
 from cue_core.shipped import DOMAINS, SHIPPED_METHODS, load_segmentation_pipeline
@@ -113,6 +115,8 @@ class SegmenterConfig:
     y_field: str = "y"
     z_field: str = "z"
     intensity_field: str = "intensity"
+    # Packed colour field (float32 0x00RRGGBB), read only by models with a colour input.
+    rgb_field: str = "rgb"
     # Append a packed `rgb` field coloured by uncertainty (RViz: colour transformer RGB8).
     publish_rgb: bool = True
     # Uncertainty mapped to blue (first) .. red (second).
@@ -133,7 +137,7 @@ class SegmenterConfig:
             raise ConfigError(f"method {self.method!r} is unknown; allowed: "
                               f"{list(SEGMENTATION_METHODS)}")
         PipelineConfig(**self.pipeline_kwargs()).validate()
-        for name in ("x_field", "y_field", "z_field", "intensity_field"):
+        for name in ("x_field", "y_field", "z_field", "intensity_field", "rgb_field"):
             if not getattr(self, name):
                 raise ConfigError(f"{name} must not be empty")
         rng = self.uncertainty_colormap_range
@@ -189,6 +193,7 @@ PARAMETERS: dict[str, ParamSpec] = {
     "y_field": ParamSpec("name of the y field of the input"),
     "z_field": ParamSpec("name of the z field of the input"),
     "intensity_field": ParamSpec("name of the intensity field (read if the model uses it)"),
+    "rgb_field": ParamSpec("name of the packed colour field (read if the model uses colour)"),
     "publish_rgb": ParamSpec("append a packed rgb field coloured by uncertainty"),
     "uncertainty_colormap_range": ParamSpec("[vmin, vmax]: uncertainty mapped blue .. red"),
     "uncertainty_threshold": ParamSpec("diagnostics fraction_uncertain counts points above "
@@ -223,6 +228,7 @@ COUNTERS: dict[str, str] = {
     "dropped_malformed": "inconsistent layout (fields, point_step, row_step, datatypes)",
     "dropped_no_xyz": "no x/y/z field of the configured names",
     "dropped_no_intensity": "the model reads intensity and the cloud has none",
+    "dropped_no_rgb": "the model reads colour and the cloud has no rgb field",
     "dropped_too_many_points": "more points than max_points",
     "dropped_field_conflict": "the input already has a label/uncertainty/confidence field",
     "dropped_pipeline_error": "the pipeline refused the cloud (e.g. coordinates off the grid)",
@@ -242,13 +248,15 @@ class ProcessOptions:
     publish_rgb: bool = True
     rgb_range: tuple[float, float] = (0.0, 1.0)
     uncertainty_threshold: float = 0.5
+    rgb_field: str = "rgb"
 
     @classmethod
     def from_config(cls, cfg: SegmenterConfig) -> ProcessOptions:
         """The options a :class:`SegmenterConfig` sets."""
         lo, hi = cfg.uncertainty_colormap_range
         return cls(cfg.x_field, cfg.y_field, cfg.z_field, cfg.intensity_field,
-                   cfg.publish_rgb, (float(lo), float(hi)), cfg.uncertainty_threshold)
+                   cfg.publish_rgb, (float(lo), float(hi)), cfg.uncertainty_threshold,
+                   cfg.rgb_field)
 
 
 class SegmenterStats:
@@ -354,8 +362,9 @@ class CloudProcessor:
 
     def _read(
         self, msg: Any, pipeline: SegmentationPipeline, opts: ProcessOptions,
-    ) -> np.ndarray | None:
-        """The points of an acceptable cloud (structured (N,)), or None (dropped, counted)."""
+    ) -> tuple[np.ndarray, tuple[np.ndarray | None, np.ndarray | None]] | None:
+        """The points of an acceptable cloud (structured (N,)) and the model's extra inputs
+        (intensity, rgb; None where it does not read them), or None (dropped, counted)."""
         try:
             height, row_step = int(msg.height), int(msg.row_step)
             size = memoryview(msg.data).nbytes
@@ -387,19 +396,24 @@ class CloudProcessor:
             self._drop("dropped_field_conflict",
                        f"input already has field(s) {clash}; rename them upstream")
             return None
-        if n and _needs_intensity(pipeline) and opts.intensity_field not in names:
-            self._drop("dropped_no_intensity",
-                       f"the model reads intensity but the cloud has no field "
-                       f"{opts.intensity_field!r} (fields: {list(names)})")
-            return None
-        return points
+        if n:
+            try:
+                inputs = cloud_inputs(points, pipeline.checkpoint.model.input_fields(),
+                                      opts.intensity_field, opts.rgb_field)
+            except MissingInputField as err:
+                self._drop(f"dropped_no_{err.kind}", str(err))
+                return None
+        else:
+            inputs = (None, None)
+        return points, inputs
 
     def _process(
         self, msg: Any, pipeline: SegmentationPipeline, opts: ProcessOptions, start: float,
     ) -> PointCloud2 | None:
-        points = self._read(msg, pipeline, opts)
-        if points is None:
+        read = self._read(msg, pipeline, opts)
+        if read is None:
             return None
+        points, (inten, rgb) = read
         n = int(points.shape[0])
         if n == 0:
             result = _empty_result(0)
@@ -408,13 +422,11 @@ class CloudProcessor:
             with np.errstate(over="ignore", invalid="ignore"):
                 xyz = np.stack([points[a].astype(np.float32)
                                 for a in (opts.x_field, opts.y_field, opts.z_field)], axis=1)
-                inten = (points[opts.intensity_field].astype(np.float32)
-                         if _needs_intensity(pipeline) else None)
             threads = pipeline.config.threads
             if threads and torch.get_num_threads() != threads:
                 torch.set_num_threads(threads)  # per thread under OpenMP: set in the worker
             try:
-                result = pipeline.run(xyz, inten)
+                result = pipeline.run(xyz, inten, rgb=rgb)
             except DataError as err:
                 self._drop("dropped_pipeline_error", f"cloud refused by the pipeline: {err}")
                 return None
@@ -438,10 +450,6 @@ class CloudProcessor:
 def _names(msg: Any, points: np.ndarray) -> set[str]:
     """Field names and component names (``name_i`` of count > 1 fields) of a cloud."""
     return set(points.dtype.names or ()) | {str(f.name) for f in msg.fields}
-
-
-def _needs_intensity(pipeline: SegmentationPipeline) -> bool:
-    return pipeline.checkpoint.model.in_channels >= 2
 
 
 def _empty_result(n: int) -> SegmentationResult:

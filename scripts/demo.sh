@@ -57,9 +57,10 @@ PY
 fi
 
 log "simulating $scans outdoor LiDAR scans -> $run/sim_bag"
-# the shipped models were trained on the simulator's overlapping reflectivities
+# the shipped models were trained on the simulator's overlapping reflectivities and its
+# earlier object counts
 python -m cue_core.sim.make_bag --domain outdoor --scans "$scans" --seed 0 --appearance ambiguous \
-  --out "$run/sim_bag"
+  --small-objects 1 --out "$run/sim_bag"
 
 log "evaluating with $config"
 python -m cue_ros.bag_eval "$run/sim_bag" --config "$config" "${model_args[@]}" \

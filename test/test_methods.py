@@ -20,7 +20,8 @@ from cue_core.methods import (
 from cue_core.model.sparse import SparseTensor
 from cue_core.pipeline import SegmentationPipeline
 from cue_core.sim.dataset import SimDataset
-from cue_core.train import Trainer, point_features
+from cue_core.inputs import point_features
+from cue_core.train import Trainer
 from cue_core.voxel import voxelize
 from train_helpers import tiny_config, tiny_pairs, tiny_scans
 
@@ -82,8 +83,8 @@ def test_segmentation_method_trains_and_keeps_contract(method, scans, tmp_path):
     scan = SimDataset(scans, "val")[0]
     pipe, res = _check_seg_contract(result.checkpoint, scan)
     # raw MethodOutput on voxels
-    feats = torch.from_numpy(point_features(ck.model.in_channels, scan.intensity,
-                                            len(scan.xyz)))[np.isfinite(scan.xyz).all(1)]
+    feats = torch.from_numpy(point_features(ck.model.input_fields(), len(scan.xyz),
+                                            scan.intensity))[np.isfinite(scan.xyz).all(1)]
     pts = torch.from_numpy(scan.xyz[np.isfinite(scan.xyz).all(1)])
     vox = voxelize(pts, ck.model.voxel_size, feats)
     out = predict(method, ck.net, SparseTensor(vox.coords, vox.feats), ck.inference)

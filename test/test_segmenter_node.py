@@ -35,6 +35,7 @@ from cue_core.methods import get_method
 from cue_core.model.config import ModelConfig
 from cue_core.model.network import build_network
 from cue_core.pipeline import PipelineConfig, SegmentationPipeline, output_fields
+from cue_core.sim import DepthCameraConfig
 from cue_core.shipped import (
     INDEX_FORMAT,
     SHIPPED_METHODS,
@@ -339,6 +340,45 @@ def test_processor_labels_nothing_below_min_points(tmp_path) -> None:
     out = processor.process(_cloud(lidar_points(60, 2)))  # 60 finite points: labelled
     assert (core_pc.read_points(out)["label"] != 255).all()
     assert processor.stats.counters["clouds_below_min_points"] == 1
+
+
+def test_processor_feeds_the_colour_field_to_a_colour_model(tmp_path) -> None:
+    """A model reading [intensity, rgb] gets the packed `rgb` field of an RGB-D cloud (the
+    labels equal the offline pipeline's on the unpacked colour, and depend on it); a cloud
+    without `rgb` is dropped and counted; the input colour is kept, not overwritten."""
+    from cue_core.sim import make_scene
+    from cue_core.sim.bag import scan_to_structured
+    from cue_core.sim.sensors import scan_depth
+    from cue_core.sim.trajectory import camera_poses
+    from cue_ros.segmenter import CloudProcessor, ProcessOptions
+
+    torch.manual_seed(7)
+    cfg = ModelConfig(heads="cue", num_classes=len(CLASSES), embed_dim=8, in_channels=5,
+                      inputs=["intensity", "rgb"], voxel_size=0.1)
+    path = tmp_path / "indoor_cue.pt"
+    save_checkpoint(path, build_network(cfg), method="cue", domain="indoor",
+                    class_names=CLASSES, class_colors=COLORS, input_fields=["intensity", "rgb"])
+    with pytest.raises(ConfigError, match="input_fields"):
+        save_checkpoint(tmp_path / "bad.pt", build_network(cfg), method="cue", domain="indoor",
+                        class_names=CLASSES, class_colors=COLORS, input_fields=["intensity"])
+    pipeline = SegmentationPipeline.from_checkpoint(path, config=PipelineConfig(threads=1))
+    processor = CloudProcessor(pipeline, ProcessOptions())
+    cam = DepthCameraConfig(width=48, height=36)
+    scene = make_scene("indoor", 3)
+    rng = np.random.default_rng(0)
+    scan, _ = scan_depth(scene, camera_poses(scene, 1, cam, rng)[0], cam, rng)
+    pts = scan_to_structured(scan)
+    out = core_pc.read_points(processor.process(_cloud(pts, "camera", height=36)))
+    assert np.array_equal(out["rgb"], pts["rgb"])  # the camera's colour, not the ramp
+    colour = core_pc.unpack_rgb(pts["rgb"])
+    want = pipeline.run(scan.xyz, scan.intensity, rgb=colour)
+    assert np.array_equal(out["label"], want.label) and want.valid.sum() > 100
+    a, b = (pipeline.run(scan.xyz, scan.intensity, rgb=c, keep_probs=True).probs
+            for c in (colour, colour[:, ::-1]))
+    assert not np.allclose(a, b)
+    no_rgb = np.ascontiguousarray(pts[["x", "y", "z", "intensity"]])
+    assert processor.process(_cloud(no_rgb, "camera", height=36)) is None
+    assert processor.stats.counters["dropped_no_rgb"] == 1
 
 
 def test_docs_list_every_parameter_and_counter() -> None:

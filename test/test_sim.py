@@ -96,6 +96,11 @@ def test_scan_sizes_and_fields(indoor_scans: list[Scan], outdoor_scans: list[Sca
         assert np.all(s.intensity[~np.isfinite(s.xyz).all(1)] == 0)
         assert s.intensity[np.isfinite(s.xyz).all(1)].std() > 0.02
         assert s.pose.shape == (4, 4) and np.allclose(s.pose[3], [0, 0, 0, 1])
+        # no camera inside or against furniture: every view sees a good part of the room
+        assert s.valid().mean() > 0.25
+        # colour image: (N, 3) in [0, 1], 0 where there is no return
+        assert s.rgb.dtype == np.float32 and s.rgb.shape == (len(s.xyz), 3)
+        assert np.all((s.rgb >= 0) & (s.rgb <= 1)) and np.all(s.rgb[~s.valid()] == 0)
 
 
 def test_organized_depth_keeps_shape_and_nans(indoor_scans: list[Scan], tmp_path) -> None:
@@ -289,6 +294,43 @@ def test_appearance_changes_only_the_reflectivities(domain: str) -> None:
         from_dict(SceneConfig, {"appearance": "bright"})
 
 
+def test_colour_image_changes_no_other_array() -> None:
+    """The colour draws use their own stream: with or without it, every other array is the
+    same (so data of manifest formats 1-2 regenerate exactly with ``color: false``)."""
+    kw = dict(domain="indoor", n_train=4, n_shifted=2, camera=SMALL_CAMERA,
+              shifted_camera=replace(SMALL_CAMERA, hfov_deg=86.0, color_gain=(1.1, 1.0, 0.9)))
+    on = DatasetConfig(**kw)
+    off = replace(on, camera=replace(on.camera, color=False),
+                  shifted_camera=replace(on.shifted_camera, color=False))
+    for split in ("train", "test_shifted"):
+        for a, b in zip(generate_split(on, split), generate_split(off, split)):
+            assert _same(a, b) and a.rgb is not None and b.rgb is None
+    # colour separates materials: walls (paint) are brighter than chairs (wood, dark, fabric)
+    scans = list(generate_split(on, "train"))
+    lab = np.concatenate([s.label for s in scans])
+    grey = np.concatenate([s.rgb for s in scans]).mean(1)
+    names = LABEL_SETS["indoor"].names
+    assert grey[lab == names.index("wall")].mean() > grey[lab == names.index("chair")].mean() + 0.2
+    with pytest.raises(ConfigError, match="color_gain"):
+        replace(SMALL_CAMERA, color_gain=(1.0, -1.0, 1.0)).validate()
+
+
+@pytest.mark.parametrize("domain", ["indoor", "outdoor"])
+def test_small_objects_places_more_of_the_rarest_classes(domain: str) -> None:
+    rare = {"indoor": ["sofa", "toilet", "sink", "bathtub", "otherfurniture"],
+            "outdoor": ["bicycle", "motorcycle", "other-ground", "fence"]}[domain]
+    names = LABEL_SETS[domain].names
+    ids = [names.index(n) for n in rare]
+
+    def instances(k: float) -> int:
+        scenes = [make_scene(domain, seed, SceneConfig(small_objects=k)) for seed in range(6)]
+        return sum(int(np.isin(sc.instance_label[1:], ids).sum()) for sc in scenes)
+
+    assert instances(2.0) > 1.4 * instances(1.0)
+    with pytest.raises(ConfigError, match="small_objects"):
+        SceneConfig(small_objects=-1.0).validate()
+
+
 def test_splits_are_disjoint_and_shifted_uses_other_sensor() -> None:
     cfg = DatasetConfig(domain="indoor", n_train=6, n_val=3, n_test=3, n_shifted=2)
     seeds = {s: {x for x, _ in split_scenes(cfg, s)} for s in
@@ -327,6 +369,7 @@ def test_make_dataset_cli_and_lazy_dataset(tmp_path) -> None:
 
 
 def test_format_1_manifest_reads_as_ambiguous_and_is_reused(tmp_path) -> None:
+    """Format 1 predates `appearance`, formats 1-2 `small_objects` and the colour image."""
     from cue_core.sim.make_dataset import main
 
     out = tmp_path / "ds"
@@ -335,20 +378,28 @@ def test_format_1_manifest_reads_as_ambiguous_and_is_reused(tmp_path) -> None:
                  "--no-progress"]) == 0
     path = out / "manifest.json"
     manifest = json.loads(path.read_text())
-    assert manifest["format"] == 2 and manifest["config"]["scene"]["appearance"] == "ambiguous"
-    # what an earlier version wrote: format 1, no appearance field
+    assert manifest["format"] == 3 and manifest["config"]["scene"]["appearance"] == "ambiguous"
+    # what an earlier version wrote: format 1, no appearance / small_objects / colour fields
     del manifest["config"]["scene"]["appearance"]
+    del manifest["config"]["scene"]["small_objects"]
+    for cam in ("camera", "shifted_camera"):
+        del manifest["config"][cam]["color"]
     manifest["format"] = 1
     path.write_text(json.dumps(manifest))
     ds = SimDataset(out, "train")
     assert ds.config.scene.appearance == "ambiguous"
+    assert ds.config.scene.small_objects == 1.0 and not ds.config.camera.color
+    assert SceneConfig().small_objects == 2.0 and DepthCameraConfig().color  # defaults now
     mtime = (out / "train" / "000000.npz").stat().st_mtime_ns
     assert ensure_dataset(ds.config, out)["format"] == 1  # reused, nothing rewritten
+    # the depth camera (here with today's colour image) does not enter LiDAR data: reused
+    other_camera = replace(ds.config, camera=DepthCameraConfig(), shifted_camera=SMALL_CAMERA)
+    assert ensure_dataset(other_camera, out)["format"] == 1
     assert (out / "train" / "000000.npz").stat().st_mtime_ns == mtime
     distinct = replace(ds.config, scene=SceneConfig(appearance="distinct"))
     assert DatasetConfig().scene.appearance == "distinct"  # the default now
     regenerated = ensure_dataset(distinct, out)
-    assert regenerated["format"] == 2
+    assert regenerated["format"] == 3
     assert regenerated["config"]["scene"]["appearance"] == "distinct"
     manifest["format"] = 99
     path.write_text(json.dumps(manifest))

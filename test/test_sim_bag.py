@@ -9,7 +9,7 @@ from rosbags.typesys import Stores, get_typestore
 from scipy.spatial.transform import Rotation
 
 from cue_core.errors import BagError
-from cue_core.pointcloud import FLOAT32, UINT16, read_points
+from cue_core.pointcloud import FLOAT32, UINT16, read_points, unpack_rgb
 from cue_core.sim import DepthCameraConfig, LidarConfig, make_scene, sequence
 from cue_core.sim.bag import scan_to_structured, stamp_ns, write_bag
 
@@ -79,8 +79,8 @@ def test_depth_bag_is_organized_with_nans(tmp_path, depth_scans) -> None:
     for scan, cloud, tf in zip(depth_scans, clouds, tfs):
         assert (cloud.height, cloud.width) == (30, 40) and not cloud.is_dense
         assert cloud.header.frame_id == "camera_depth_optical_frame"
-        assert [f.name for f in cloud.fields] == ["x", "y", "z", "intensity", "gt_label",
-                                                  "gt_instance"]
+        assert [f.name for f in cloud.fields] == ["x", "y", "z", "intensity", "rgb",
+                                                  "gt_label", "gt_instance"]
         grid = read_points(cloud, reshape_organized_cloud=True)
         assert grid.shape == (30, 40)
         img = scan.xyz.reshape(30, 40, 3)
@@ -89,6 +89,10 @@ def test_depth_bag_is_organized_with_nans(tmp_path, depth_scans) -> None:
         assert np.isnan(grid["z"]).any()
         assert np.array_equal(grid["gt_label"].ravel(), scan.label)
         assert np.array_equal(grid["intensity"].ravel(), scan.intensity)
+        # colour packed as RViz / PCL expect, exact to 8 bits per channel
+        rgb = unpack_rgb(grid["rgb"].ravel())
+        assert np.abs(rgb - scan.rgb).max() <= 0.5 / 255 + 1e-6
+        assert rgb[np.isfinite(scan.xyz).all(1)].std() > 0.02
         tr = tf.transforms[0]
         assert tr.child_frame_id == cloud.header.frame_id and tr.header.frame_id == "world"
         assert np.allclose([tr.transform.translation.x, tr.transform.translation.y,

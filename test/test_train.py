@@ -149,6 +149,38 @@ def test_checkpoint_in_pipeline_equals_in_memory_model(scans, tmp_path):
         assert np.all(np.isin(b.label[b.valid], np.arange(19)))
 
 
+def test_colour_model_reads_rgb_in_training_pipeline_and_evaluation(tmp_path):
+    """An indoor model with inputs [intensity, rgb]: the colour reaches the network (changing
+    it changes the output), the checkpoint names its fields, a cloud without colour is refused."""
+    from cue_core.evaluate import evaluate_segmentation
+
+    data = tiny_scans(tmp_path / "indoor", domain="indoor", n_test=1)
+    cfg = tiny_config("se", domain="indoor",
+                      model={"in_channels": 5, "inputs": ["intensity", "rgb"]})
+    result = Trainer(cfg, tmp_path / "run", data_dir=data, progress=False).run()
+    ck = load_checkpoint(result.checkpoint)
+    assert ck.input_fields == ["intensity", "rgb"] and ck.model.in_channels == 5
+    pipe = SegmentationPipeline(ck)
+    scan = SimDataset(data, "val")[0]
+    assert scan.rgb is not None and scan.rgb.shape == (len(scan), 3)
+    a = pipe.run(scan.xyz, scan.intensity, keep_probs=True, rgb=scan.rgb)
+    b = pipe.run(scan.xyz, scan.intensity, keep_probs=True, rgb=1.0 - scan.rgb)
+    assert a.valid.any() and not np.allclose(a.probs, b.probs)
+    with pytest.raises(DataError, match="rgb"):
+        pipe.run(scan.xyz, scan.intensity)
+    ev = evaluate_segmentation(pipe, SimDataset(data, "test"), n_boot=0)
+    assert 0.0 <= ev.metrics["accuracy"] <= 1.0
+
+
+def test_model_inputs_must_match_in_channels():
+    with pytest.raises(ConfigError, match="in_channels"):
+        tiny_config("se", domain="indoor", model={"in_channels": 4, "inputs": ["intensity", "rgb"]})
+    with pytest.raises(ConfigError, match="inputs"):
+        tiny_config("se", domain="indoor", model={"in_channels": 2, "inputs": ["depth"]})
+    with pytest.raises(ConfigError, match="needs model.inputs"):
+        tiny_config("se", domain="indoor", model={"in_channels": 5})
+
+
 def _records(out: Path) -> list[dict]:
     return [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
 

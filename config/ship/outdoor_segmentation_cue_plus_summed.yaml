@@ -15,7 +15,7 @@ data:
     n_test: 6
     n_shifted: 6
     scans_per_scene: 3
-    scene: {appearance: ambiguous}  # the reflectivities these models were trained on
+    scene: {appearance: ambiguous, small_objects: 1.0}  # the reflectivities these models were trained on
   max_points: 0
 model:
   task: segmentation

@@ -14,25 +14,37 @@ jobs: 2
 n_boot: 0            # runs with several seeds: their spread over seeds is the interval
 n_boot_single: 100   # runs with one seed: a 95 % scan bootstrap (cue_core.metrics.ScanResampledMetrics)
 order: seed
-# Every dataset pins the reflectivities it was generated with (manifest format 1, before the
-# simulator's default became `distinct`; see docs/simulator.md, "Hardness").
+# Every dataset pins the reflectivities and object counts it was generated with (manifest format 1,
+# before the simulator's defaults became `distinct` and `small_objects: 2`; docs/simulator.md).
+# and no colour image (format 3's depth camera has one; a nested dict replaces the whole camera,
+# so the shifted camera of cue_core.sim.config.shifted_camera is spelled out).
 datasets:
   outdoor: {domain: outdoor, kind: scans, seed: 0, n_train: 160, n_val: 60, n_test: 60,
-            n_shifted: 60, scans_per_scene: 3, scene: {appearance: ambiguous}}
+            n_shifted: 60, scans_per_scene: 3,
+            scene: {appearance: ambiguous, small_objects: 1.0}}
   indoor: {domain: indoor, kind: scans, seed: 0, n_train: 240, n_val: 60, n_test: 60,
-           n_shifted: 60, scans_per_scene: 3, scene: {appearance: ambiguous}}
+           n_shifted: 60, scans_per_scene: 3, scene: {appearance: ambiguous, small_objects: 1.0},
+           camera: {color: false},
+           shifted_camera: &shifted_no_color {width: 212, height: 120, hfov_deg: 86.0,
+                                              noise_scale: 3.0, dropout: 0.06, edge_dropout: 0.5,
+                                              flying_pixels: 0.5, height_range: [0.9, 1.9],
+                                              intensity_noise: 0.06, color: false}}
   indoor_small: {domain: indoor, kind: scans, seed: 0, n_train: 24, n_val: 60, n_test: 60,
-                 n_shifted: 60, scans_per_scene: 3, scene: {appearance: ambiguous}}
+                 n_shifted: 60, scans_per_scene: 3,
+                 scene: {appearance: ambiguous, small_objects: 1.0},
+                 camera: {color: false}, shifted_camera: *shifted_no_color}
   # feature pairs: the feature configs' sensors, more test pairs
   indoor_pairs: {domain: indoor, kind: pairs, seed: 0, n_train: 24, n_val: 6, n_test: 12,
-                 n_shifted: 12, scans_per_scene: 4, scene: {appearance: ambiguous},
-                 camera: {width: 96, height: 72},
+                 n_shifted: 12, scans_per_scene: 4,
+                 scene: {appearance: ambiguous, small_objects: 1.0},
+                 camera: {width: 96, height: 72, color: false},
                  pairs: {fragment_views: 3, fragments_per_scene: 5},
                  shifted_camera: {width: 106, height: 60, hfov_deg: 86.0, noise_scale: 3.0,
                                   dropout: 0.06, edge_dropout: 0.5, flying_pixels: 0.5,
-                                  height_range: [0.9, 1.9]}}
+                                  height_range: [0.9, 1.9], color: false}}
   outdoor_pairs: {domain: outdoor, kind: pairs, seed: 0, n_train: 24, n_val: 6, n_test: 12,
-                  n_shifted: 12, scans_per_scene: 4, scene: {appearance: ambiguous}}
+                  n_shifted: 12, scans_per_scene: 4,
+                  scene: {appearance: ambiguous, small_objects: 1.0}}
 runs:
   # ---- segmentation: se (serves se, temp_scaling, rg) ----
   - name: outdoor_seg_se

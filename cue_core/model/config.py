@@ -6,7 +6,8 @@ from dataclasses import dataclass
 from typing import Literal
 
 from cue_core.config import check_range
-from cue_core.errors import ConfigError
+from cue_core.errors import ConfigError, DataError
+from cue_core.inputs import INPUT_FIELDS, input_channels
 
 __all__ = ["ModelConfig", "HEADS"]
 
@@ -18,7 +19,7 @@ class ModelConfig:
     """What :func:`cue_core.model.build_network` builds.
 
     The pipeline feeds ``in_channels`` input features per voxel: a constant 1 (occupancy) first,
-    then the voxel-mean intensity when the scan has one and ``in_channels == 2``.
+    then the voxel means of :meth:`input_fields` (see :mod:`cue_core.inputs`).
     """
 
     # "segmentation": MinkUNet-style residual UNet, mu raw (classifier reads it) + logits;
@@ -27,8 +28,12 @@ class ModelConfig:
     # Backbone size preset: "small" meets the CPU real-time target, "reference" is the paper's size
     # (MinkUNet34C-like / FCGF [32, 64, 128, 256], first kernel 5), "medium" in between.
     backbone: Literal["small", "medium", "reference"] = "small"
-    # Input features per voxel (1 = occupancy ones; 2 = ones + intensity).
+    # Input features per voxel (1 = occupancy ones; 2 = ones + intensity; with ``inputs`` set:
+    # 1 + the channels of those fields).
     in_channels: int = 1
+    # Per-point fields read after the ones, in order ("intensity": 1 channel, "rgb": 3);
+    # None = from in_channels (1: none, 2: intensity), what configs before this field meant.
+    inputs: list[str] | None = None
     # Number of classes (segmentation); ignored by the feature task.
     num_classes: int = 20
     # Embedding dimension D (paper: 96 for segmentation, 32 for features).
@@ -52,6 +57,19 @@ class ModelConfig:
     def validate(self) -> None:
         """Check ranges; raises ConfigError naming the field."""
         check_range("model.in_channels", self.in_channels, 1)
+        if self.inputs is not None:
+            if len(set(self.inputs)) != len(self.inputs):
+                raise ConfigError(f"model.inputs has a field twice: {self.inputs}")
+            try:
+                need = input_channels(self.inputs)
+            except DataError as err:
+                raise ConfigError(f"model.inputs: {err}") from err
+            if need != self.in_channels:
+                raise ConfigError(f"model.in_channels is {self.in_channels} but model.inputs "
+                                  f"{self.inputs} give {need} channels (1 + the fields')")
+        elif self.in_channels > 2:
+            raise ConfigError(f"model.in_channels {self.in_channels} needs model.inputs (the "
+                              f"fields it reads, of {list(INPUT_FIELDS)})")
         check_range("model.num_classes", self.num_classes, 2)
         check_range("model.embed_dim", self.embed_dim, 2)
         check_range("model.rank", self.rank, 1, self.embed_dim)
@@ -59,3 +77,9 @@ class ModelConfig:
         check_range("model.voxel_size", self.voxel_size, 0.0, low_open=True)
         if self.heads == "au" and self.task != "segmentation":
             raise ConfigError("model.heads: 'au' needs task 'segmentation' (it models logits)")
+
+    def input_fields(self) -> list[str]:
+        """The per-point fields the network reads after the ones (``inputs`` or legacy)."""
+        if self.inputs is not None:
+            return list(self.inputs)
+        return ["intensity"] if self.in_channels >= 2 else []

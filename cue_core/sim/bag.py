@@ -4,8 +4,9 @@ Topics:
 
 - ``/points`` (``sensor_msgs/msg/PointCloud2``): LiDAR scans as x, y, z, intensity (float32),
   ring, gt_label, gt_instance (uint16), unorganized; depth scans as x, y, z, intensity
-  (IR amplitude, 0 where no return), gt_label,
-  gt_instance, organized height x width with NaN where there is no return (``is_dense`` false).
+  (IR amplitude, 0 where no return), rgb (float32 holding 0x00RRGGBB, the PCL / RViz packing;
+  when the camera has a colour image), gt_label, gt_instance, organized height x width with NaN
+  where there is no return (``is_dense`` false).
 - ``/gt/odom`` (``nav_msgs/msg/Odometry``): the ground-truth sensor pose in ``world``,
   ``child_frame_id`` = the cloud's frame, twist from finite differences in the child frame.
 - ``/tf`` (``tf2_msgs/msg/TFMessage``): the same pose as the transform ``world`` -> sensor.
@@ -25,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from cue_core.errors import BagError
+from cue_core.pointcloud import pack_rgb
 from cue_core.sim.sensors import Scan
 
 __all__ = ["WORLD_FRAME", "cloud_dtype", "scan_to_structured", "scan_to_cloud", "write_bag",
@@ -51,6 +53,9 @@ def cloud_dtype(scan: Scan) -> np.dtype:
     if scan.ring is not None:
         names.append("ring")
         formats.append(np.uint16)
+    if scan.rgb is not None:
+        names.append("rgb")
+        formats.append(np.float32)
     names += ["gt_label", "gt_instance"]
     formats += [np.uint16, np.uint16]
     return np.dtype({"names": names, "formats": formats})
@@ -65,6 +70,8 @@ def scan_to_structured(scan: Scan) -> np.ndarray:
         out["intensity"] = scan.intensity
     if scan.ring is not None:
         out["ring"] = scan.ring
+    if scan.rgb is not None:
+        out["rgb"] = pack_rgb(np.round(np.clip(scan.rgb, 0.0, 1.0) * 255.0))
     out["gt_label"] = scan.label
     out["gt_instance"] = scan.instance
     return out

@@ -94,6 +94,13 @@ class DepthCameraConfig:
     # True: the camera divides the range falloff out with its own depth (a calibrated
     # reflectivity image, as some ToF SDKs give), so only the incidence falloff remains.
     intensity_range_compensated: bool = False
+    # An RGB image registered to the depth (an RGB-D camera): the instance's albedo x Lambert
+    # shading x a per-image auto-exposure gain x the white balance + noise, 0 where no return;
+    # False = no colour. Colour draws come from their own stream: the other arrays are the same.
+    color: bool = True
+    color_noise: float = 0.03  # std of additive noise per channel (colour in [0, 1])
+    color_gain: tuple[float, float, float] = (1.0, 1.0, 1.0)  # white balance (R, G, B gains)
+    exposure_range: tuple[float, float] = (0.8, 1.2)  # per-image auto-exposure gain
 
     def validate(self) -> None:
         check_range("camera.width", self.width, 4, 4096)
@@ -104,8 +111,14 @@ class DepthCameraConfig:
             raise ConfigError("camera.max_depth must be > camera.min_depth")
         for name in ("dropout", "grazing_dropout", "edge_dropout", "flying_pixels"):
             check_range(f"camera.{name}", getattr(self, name), 0.0, 1.0)
-        for name in ("noise_a", "noise_b", "noise_scale", "intensity_noise"):
+        for name in ("noise_a", "noise_b", "noise_scale", "intensity_noise", "color_noise"):
             check_range(f"camera.{name}", getattr(self, name), 0.0)
+        if len(self.color_gain) != 3 or min(self.color_gain) < 0:
+            raise ConfigError(f"camera.color_gain must be three gains >= 0, got {self.color_gain}")
+        lo, hi = self.exposure_range
+        if not 0 < lo <= hi:
+            raise ConfigError(f"camera.exposure_range must be (low, high) with 0 < low <= high, "
+                              f"got {self.exposure_range}")
 
     def intrinsics(self) -> tuple[float, float, float, float]:
         """(fx, fy, cx, cy) in pixels, filling the defaults."""
@@ -130,6 +143,15 @@ class SceneConfig:
     # wide range; the only kind before manifest format 2, used by the benchmark of
     # docs/results.md and the shipped models). Same geometry either way (the same random draws).
     appearance: Appearance = APPEARANCES[0]
+    # multiplies how often the classes with the fewest points are placed (outdoor: bicycles,
+    # motorcycles, gravel patches, fenced gaps; indoor: sofas, toilets, vanities, bathtubs with
+    # shower curtains, other furniture), so a short run sees enough of them. 1.0 = the counts
+    # before manifest format 3 (the benchmark of docs/results.md and the shipped models).
+    small_objects: float = 2.0
+    # revision of the "distinct" reflectivity table: 1 = before manifest format 3; 2 = outdoor
+    # gravel / paved islands (other-ground) bright and fences dark, apart from their
+    # neighbours (parking, sidewalk; buildings, vans). Ignored by "ambiguous".
+    distinct_revision: int = 2
 
     def validate(self) -> None:
         if self.appearance not in APPEARANCES:
@@ -137,6 +159,8 @@ class SceneConfig:
                               f"got {self.appearance!r}")
         check_range("scene.furniture_density", self.furniture_density, 0.1, 5.0)
         check_range("scene.clutter", self.clutter, 0.0, 5.0)
+        check_range("scene.small_objects", self.small_objects, 0.0, 5.0)
+        check_range("scene.distinct_revision", self.distinct_revision, 1, 2)
         check_range("scene.street_length", self.street_length, 40.0, 1000.0)
 
 
@@ -211,10 +235,12 @@ def shifted_lidar() -> LidarConfig:
 
 
 def shifted_camera() -> DepthCameraConfig:
-    """The test-time "different sensor": wider FOV, other resolution, twice the noise."""
+    """The test-time "different sensor": wider FOV, other resolution, twice the noise, a warmer
+    white balance."""
     return DepthCameraConfig(width=212, height=120, hfov_deg=86.0, noise_scale=3.0,
                              dropout=0.06, edge_dropout=0.5, flying_pixels=0.5,
-                             height_range=(0.9, 1.9), intensity_noise=0.06)
+                             height_range=(0.9, 1.9), intensity_noise=0.06, color_noise=0.06,
+                             color_gain=(1.12, 1.0, 0.85), exposure_range=(0.65, 1.3))
 
 
 @dataclass

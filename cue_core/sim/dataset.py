@@ -32,14 +32,17 @@ from cue_core.sim.trajectory import (
     ScanPair, camera_poses, lidar_poses, make_pairs, simulate_scan,
 )
 
-__all__ = ["SPLITS", "generate_dataset", "ensure_dataset", "manifest_config", "SimDataset",
+__all__ = ["SPLITS", "generate_dataset", "ensure_dataset", "manifest_config", "data_key",
+           "SimDataset",
            "split_scenes", "generate_split", "load_pair", "save_pair"]
 
 SPLITS = ("train", "val", "test", "test_shifted")
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 #: Manifest formats this version reads. Format 1 predates ``SceneConfig.appearance``: its data
-#: were drawn with the then only reflectivities, ``"ambiguous"``.
-READABLE_FORMATS = (1, 2)
+#: were drawn with the then only reflectivities, ``"ambiguous"``. Formats 1-2 predate
+#: ``SceneConfig.small_objects`` (their counts are 1.0), ``distinct_revision`` (1) and the
+#: depth camera's colour image.
+READABLE_FORMATS = (1, 2, 3)
 
 
 def _scene_seed(seed: int, split: str, index: int) -> int:
@@ -164,7 +167,34 @@ def manifest_config(manifest: dict[str, Any]) -> DatasetConfig:
     doc = copy.deepcopy(manifest["config"])
     if fmt == 1:
         doc.setdefault("scene", {}).setdefault("appearance", "ambiguous")
+    if fmt in (1, 2):
+        doc.setdefault("scene", {}).setdefault("small_objects", 1.0)
+        doc["scene"].setdefault("distinct_revision", 1)
+        for cam in ("camera", "shifted_camera"):
+            if cam in doc:
+                doc[cam].setdefault("color", False)
     return from_dict(DatasetConfig, doc)
+
+
+_COLOR_FIELDS = ("color_noise", "color_gain", "exposure_range")
+
+
+def data_key(cfg: DatasetConfig) -> dict[str, Any]:
+    """The parts of ``cfg`` its data depend on (what :func:`ensure_dataset` compares): the
+    sensors of the other domain, the colour settings of a camera without colour and the
+    revision of a reflectivity table not in use dropped."""
+    doc = to_dict(cfg)
+    if cfg.scene.appearance != "distinct":
+        doc["scene"].pop("distinct_revision", None)
+    unused = ("camera", "shifted_camera") if cfg.domain == "outdoor" else ("lidar",
+                                                                          "shifted_lidar")
+    for name in unused:
+        doc.pop(name, None)
+    for name in ("camera", "shifted_camera"):
+        if name in doc and not doc[name].get("color", True):
+            for key in _COLOR_FIELDS:
+                doc[name].pop(key, None)
+    return doc
 
 
 def ensure_dataset(cfg: DatasetConfig, out: str | Path,
@@ -174,7 +204,7 @@ def ensure_dataset(cfg: DatasetConfig, out: str | Path,
     if path.is_file():
         manifest = json.loads(path.read_text())
         try:
-            same = to_dict(manifest_config(manifest)) == to_dict(cfg)
+            same = data_key(manifest_config(manifest)) == data_key(cfg)
         except (CueError, KeyError, TypeError):
             same = False  # unreadable or foreign manifest: generate afresh
         if same:

@@ -34,6 +34,38 @@ _DISTINCT_REFL = {
     "sink": (0.85, 0.95), "bathtub": (0.88, 0.98), "otherfurniture": (0.20, 0.40),
 }
 
+# RGB albedo palettes per class (the colour image of an RGB-D camera): one base colour per
+# instance, drawn from its class's palette, jittered. Each class has its own materials, and
+# neighbouring classes share some (white for beds, doors, desks, tables, appliances and
+# ceramics; wood for cabinets, tables, desks, doors, chairs; fabrics for sofas and curtains), so
+# colour narrows a point down to a few classes, not one. Walls are tinted paints, ceramics a
+# neutral white: they differ in hue, not in brightness (the exposure varies per image). Classes
+# not listed (props) draw any colour.
+_WHITE = (0.93, 0.93, 0.92)
+_COLORS: dict[str, list[tuple[float, float, float]]] = {
+    "wall": [(0.86, 0.80, 0.68), (0.76, 0.82, 0.88), (0.78, 0.86, 0.74), (0.88, 0.78, 0.78),
+             (0.88, 0.86, 0.80)],
+    "floor": [(0.62, 0.45, 0.28), (0.55, 0.55, 0.55), (0.30, 0.28, 0.32), (0.62, 0.38, 0.28)],
+    "cabinet": [(0.52, 0.35, 0.20), (0.22, 0.28, 0.42), (0.45, 0.55, 0.42), (0.65, 0.66, 0.68)],
+    "bed": [_WHITE, (0.90, 0.86, 0.76), (0.70, 0.78, 0.88)],
+    "chair": [(0.15, 0.15, 0.16), (0.35, 0.22, 0.12), (0.60, 0.20, 0.20), (0.50, 0.50, 0.52)],
+    "sofa": [(0.45, 0.45, 0.48), (0.25, 0.35, 0.55), (0.30, 0.45, 0.30), (0.40, 0.25, 0.15)],
+    "table": [(0.70, 0.52, 0.32), (0.45, 0.30, 0.18), _WHITE],
+    "door": [_WHITE, (0.55, 0.38, 0.22)],
+    "window": [(0.55, 0.65, 0.75), (0.35, 0.42, 0.50)],
+    "bookshelf": [(0.38, 0.25, 0.15), (0.18, 0.18, 0.18)],
+    "picture": [(0.80, 0.30, 0.20), (0.20, 0.40, 0.70), (0.90, 0.80, 0.30), (0.30, 0.60, 0.40)],
+    "counter": [(0.22, 0.20, 0.20), (0.48, 0.48, 0.46), (0.85, 0.85, 0.83)],
+    "desk": [_WHITE, (0.20, 0.20, 0.20), (0.75, 0.60, 0.42)],
+    "curtain": [(0.65, 0.20, 0.20), (0.75, 0.60, 0.20), (0.20, 0.50, 0.50), (0.20, 0.25, 0.45),
+                (0.88, 0.84, 0.72)],
+    "refrigerator": [(0.72, 0.73, 0.75), _WHITE, (0.15, 0.15, 0.16)],
+    "shower curtain": [(0.55, 0.80, 0.85), (0.75, 0.65, 0.85), _WHITE],
+    "toilet": [_WHITE], "sink": [_WHITE, (0.72, 0.73, 0.75)], "bathtub": [_WHITE],
+    "otherfurniture": [(0.60, 0.60, 0.62), (0.80, 0.30, 0.20), (0.35, 0.22, 0.12)],
+}
+_COLOR_JITTER = 0.05  # std of each instance's colour around its palette entry
+
 
 class _Room:
     """Placement state: the builder, the room size, and object footprints for the camera."""
@@ -43,6 +75,9 @@ class _Room:
         self.cfg = cfg
         self.shifted = cfg.variant == "shifted"
         self.b = MeshBuilder("indoor")
+        # colours come from their own stream (a jumped copy), so the geometry and the IR
+        # amplitude are the same draws with or without a colour image
+        self.color_rng = np.random.Generator(rng.bit_generator.jumped())
         self.w = rng.uniform(3.5, 6.5)
         self.d = rng.uniform(3.0, 5.5)
         self.h = rng.uniform(2.9, 3.4) if self.shifted else rng.uniform(2.5, 2.9)
@@ -60,7 +95,15 @@ class _Room:
         label = C[name] if name in C else IGNORE_LABEL
         if self.cfg.appearance == "distinct":
             refl = _DISTINCT_REFL.get(name, refl)
-        return self.b.new_instance(label, self.u(*refl))
+        return self.b.new_instance(label, self.u(*refl), self.color(name))
+
+    def color(self, name: str) -> np.ndarray:
+        """An RGB albedo for a new instance of ``name`` (from the colour stream)."""
+        palette = _COLORS.get(name)
+        if palette is None:
+            return self.color_rng.uniform(0.1, 0.9, 3)
+        base = np.asarray(palette[self.color_rng.integers(len(palette))])
+        return base + _COLOR_JITTER * self.color_rng.normal(size=3)
 
     def note(self, name: str, centre: Any, radius: float) -> None:
         c = np.asarray(centre, dtype=np.float64)
@@ -327,6 +370,8 @@ _WALL_ITEMS = [  # (kind, width range along the wall, weight)
     ("sofa", (1.5, 2.4), 0.8), ("toilet", (0.6, 0.8), 1.0), ("vanity", (0.6, 0.95), 0.8),
     ("bathtub", (1.5, 1.8), 0.6), ("otherfurniture", (0.5, 1.0), 1.2),
 ]
+#: Wall items of the classes with the fewest points (weight * ``SceneConfig.small_objects``).
+_SMALL_ITEMS = ("sofa", "toilet", "vanity", "bathtub", "otherfurniture")
 
 
 def _wall_item(r: _Room, kind: str, o: np.ndarray, yaw: float, w: float) -> float:
@@ -446,7 +491,7 @@ def _wall_decor(r: _Room, a: np.ndarray, b: np.ndarray, yaw: float,
 
 def _clutter(r: _Room) -> None:
     """Props (ScanNet's otherprop: ignore label) on surfaces and on the floor."""
-    prop = r.b.new_instance(IGNORE_LABEL, 0.5)
+    prop = r.b.new_instance(IGNORE_LABEL, 0.5, r.color("prop"))
     for centre, size, top, yaw in r.surfaces:
         for _ in range(r.rng.poisson(2.5 * r.cfg.clutter)):
             x, y = (r.rng.uniform(-0.45, 0.45, 2) * size)
@@ -476,7 +521,7 @@ def make_room(rng: np.random.Generator, cfg: SceneConfig) -> Scene:
     w, d, h = r.w, r.d, r.h
     floor = r.inst("floor", (0.2, 0.6))
     r.b.box((w / 2, d / 2, -0.05), (w + 0.4, d + 0.4, 0.1), floor)
-    ceil = r.b.new_instance(IGNORE_LABEL, 0.5)
+    ceil = r.b.new_instance(IGNORE_LABEL, 0.5, r.color("wall"))
     r.b.box((w / 2, d / 2, h + 0.05), (w + 0.4, d + 0.4, 0.1), ceil)
     corners = [np.array(p, float) for p in ((0, 0, 0), (w, 0, 0), (w, d, 0), (0, d, 0))]
     walls = []
@@ -494,7 +539,8 @@ def make_room(rng: np.random.Generator, cfg: SceneConfig) -> Scene:
         r.b.box(c, (r.u(0.3, 1.5), r.u(0.3, 0.6), h), inst, r.u(0, np.pi))
         r.footprints.append((c[:2], 0.8))
 
-    weights = np.array([it[2] for it in _WALL_ITEMS])
+    weights = np.array([it[2] * (cfg.small_objects if it[0] in _SMALL_ITEMS else 1.0)
+                        for it in _WALL_ITEMS])
     density = cfg.furniture_density
     for a, b, yaw in walls:
         length = float(np.linalg.norm(b - a))

@@ -51,12 +51,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help="per-class reflectivities (intensity): distinct = each class its "
                         "material's range; ambiguous = overlapping, what the shipped models were "
                         "trained on (default: distinct)")
+    p.add_argument("--small-objects", type=float, default=None,
+                   help="multiplies how often the classes with the fewest points are placed "
+                        "(two-wheelers, gravel, fences; sofas, toilets, bathtubs, ...); 1 = the "
+                        "counts the shipped models were trained on (default: 2)")
+    p.add_argument("--no-color", action="store_true",
+                   help="indoor: no colour image (no rgb field; default: the depth camera "
+                        "delivers a registered colour image)")
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the exit code."""
     args = build_parser().parse_args(argv)
+    from dataclasses import replace
+
     import numpy as np
 
     from cue_core.errors import CueError
@@ -70,9 +79,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         t0 = time.perf_counter()
-        sensor = LidarConfig() if args.domain == "outdoor" else DepthCameraConfig()
+        sensor = (LidarConfig() if args.domain == "outdoor"
+                  else DepthCameraConfig(color=not args.no_color))
         rate = args.rate or (10.0 if args.domain == "outdoor" else 15.0)
-        scene = make_scene(args.domain, args.seed, SceneConfig(appearance=args.appearance))
+        scene_cfg = SceneConfig(appearance=args.appearance)
+        if args.small_objects is not None:
+            scene_cfg = replace(scene_cfg, small_objects=args.small_objects)
+        scene_cfg.validate()
+        scene = make_scene(args.domain, args.seed, scene_cfg)
         noise = LabelNoiseConfig(fraction=args.label_noise)
         noise.validate()
         scans = sequence(scene, sensor, args.scans, rate, np.random.default_rng(args.seed),

@@ -54,6 +54,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="per-class reflectivities (LiDAR intensity / IR amplitude): distinct = "
                         "each class its material's range; ambiguous = overlapping ranges, the "
                         "benchmark's and the shipped models' data (default: distinct)")
+    p.add_argument("--small-objects", type=float, default=None,
+                   help="multiplies how often the classes with the fewest points are placed "
+                        "(two-wheelers, gravel, fences; sofas, toilets, bathtubs, ...); 1 = the "
+                        "benchmark's and the shipped models' counts (default: 2)")
+    p.add_argument("--no-color", action="store_true",
+                   help="indoor: no colour image (scans without rgb; default: the depth "
+                        "cameras deliver a registered colour image)")
     p.add_argument("--config", default=None,
                    help="YAML with DatasetConfig fields (sensors, scenes, factors); the options "
                         "above override it")
@@ -80,10 +87,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             cfg = replace(cfg, scans_per_scene=args.scans_per_scene)
         if args.appearance is not None:
             cfg = replace(cfg, scene=replace(cfg.scene, appearance=args.appearance))
+        if args.small_objects is not None:
+            cfg = replace(cfg, scene=replace(cfg.scene, small_objects=args.small_objects))
+        if args.no_color:
+            cfg = replace(cfg, camera=replace(cfg.camera, color=False),
+                          shifted_camera=replace(cfg.shifted_camera, color=False))
         if args.label_noise is not None:
             cfg = replace(cfg, label_noise=LabelNoiseConfig(
                 fraction=args.label_noise, band=cfg.label_noise.band))
         cfg.validate()
+        cfg.scene.validate()
         cfg.label_noise.validate()
         total = cfg.n_train + cfg.n_val + cfg.n_test + cfg.n_shifted
         from tqdm import tqdm

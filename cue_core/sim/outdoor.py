@@ -45,6 +45,9 @@ _DISTINCT_REFL = {
     "motorcycle": (0.15, 0.04), "person": (0.65, 0.05), "bicyclist": (0.75, 0.04),
     "motorcyclist": (0.55, 0.04),
 }
+# Revision 2 of the distinct table (``SceneConfig.distinct_revision``): the classes that stayed
+# at ~0 IoU moved apart from the neighbours they were taken for.
+_DISTINCT_REFL_2 = {**_DISTINCT_REFL, "other-ground": (0.58, 0.04), "fence": (0.28, 0.04)}
 
 
 class _Street:
@@ -59,11 +62,18 @@ class _Street:
         return float(self.rng.uniform(min(lo, hi), max(lo, hi)))
 
     def inst(self, name: str) -> int:
-        m, s = (_DISTINCT_REFL if self.cfg.appearance == "distinct" else _REFL)[name]
+        table = _REFL
+        if self.cfg.appearance == "distinct":
+            table = _DISTINCT_REFL if self.cfg.distinct_revision == 1 else _DISTINCT_REFL_2
+        m, s = table[name]
         return self.b.new_instance(C[name], float(np.clip(self.rng.normal(m, s), 0.02, 1.0)))
 
-    def count(self, mean_per_100m: float) -> int:
-        return int(self.rng.poisson(mean_per_100m * self.L / 100 * self.cfg.furniture_density))
+    def count(self, mean_per_100m: float, small: bool = False) -> int:
+        """How many objects on this street, ``mean_per_100m`` on average (``small``: one of the
+        classes with few points, scaled by ``SceneConfig.small_objects``)."""
+        k = self.cfg.small_objects if small else 1.0
+        return int(self.rng.poisson(mean_per_100m * self.L / 100 * self.cfg.furniture_density
+                                    * k))
 
 
 def _ground(s: _Street, name: str, y0: float, y1: float, z: float, rough: float = 0.0) -> None:
@@ -184,7 +194,7 @@ def _building_row(s: _Street, side: int, y_front: float) -> None:
     x = -s.L / 2
     while x < s.L / 2:
         w = s.u(6.0, 20.0)
-        if s.rng.random() < 0.2:  # gap: fence and hedge/bushes in front of a yard
+        if s.rng.random() < min(0.2 * s.cfg.small_objects, 0.3):  # gap: fence, bushes, a yard
             fence = s.inst("fence")
             h = s.u(0.8, 2.0)
             if s.rng.random() < 0.5:  # slatted fence: many thin boards
@@ -250,7 +260,7 @@ def make_street(rng: np.random.Generator, cfg: SceneConfig) -> Scene:
             y += park[k]
         sw = s.inst("sidewalk")  # curb face and walk: one sidewalk instance
         s.b.box((0, side * (y + walk[k] / 2), curb - 0.1), (s.L, walk[k], 0.2), sw, bottom=False)
-        for _ in range(s.rng.poisson(1.2)):  # gravel / driveway patches: other-ground
+        for _ in range(s.rng.poisson(1.2 * cfg.small_objects)):  # gravel / driveway: other-ground
             og = s.inst("other-ground")
             x0 = s.u(-s.L / 2, s.L / 2 - 10)
             s.b.box((x0 + 5, side * (y + walk[k] / 2), curb + 0.01), (s.u(4, 10), walk[k], 0.02),
@@ -279,11 +289,11 @@ def make_street(rng: np.random.Generator, cfg: SceneConfig) -> Scene:
         for _ in range(s.count(10)):
             o = np.array([s.u(-s.L / 2, s.L / 2), side * (y_walk + s.u(0.3, walk[k] - 0.3)), curb])
             _person(s, o, s.inst("person"), yaw=s.u(0, 2 * np.pi))
-        for _ in range(s.count(6)):
+        for _ in range(s.count(6, small=True)):
             o = np.array([s.u(-s.L / 2, s.L / 2), side * (y_walk + s.u(0.4, walk[k] - 0.2)), curb])
             yaw = s.u(-0.3, 0.3) + rng.choice([0, np.pi / 2])
             _two_wheeler(s, o, yaw, s.inst("bicycle"), motor=False)
-        for _ in range(s.count(3)):
+        for _ in range(s.count(3, small=True)):
             o = np.array([s.u(-s.L / 2, s.L / 2), side * (y_walk + s.u(0.5, walk[k] - 0.3)), curb])
             _two_wheeler(s, o, s.u(-0.3, 0.3), s.inst("motorcycle"), motor=True)
         # parked vehicles in a row
@@ -319,7 +329,7 @@ def make_street(rng: np.random.Generator, cfg: SceneConfig) -> Scene:
                s.u(-0.05, 0.05) + np.pi * rng.integers(0, 2), "truck" if rng.random() < 0.5
                else "other-vehicle")
     for name, motor, per in (("bicyclist", False, 5), ("motorcyclist", True, 4)):
-        for _ in range(s.count(per)):
+        for _ in range(s.count(per, small=True)):
             yy = rng.choice([-1, 1]) * s.u(half_road - 1.2, half_road + 0.5 * park[0])
             o = np.array([s.u(-s.L / 2, s.L / 2), yy, 0.0])
             yaw = s.u(-0.2, 0.2) + np.pi * rng.integers(0, 2)

@@ -49,6 +49,8 @@ class Scene:
         instance_area: (I+1,) float64 surface area of each instance (m^2).
         reflectivity: (I+1,) float32 LiDAR reflectivity of each instance in [0, 1].
         domain: "indoor" or "outdoor".
+        color: (I+1, 3) float32 RGB albedo of each instance in [0, 1] (grey unless the
+            generator paints it; the depth camera's colour image reads it).
         meta: free-form generator output (room size, sensor paths, object centres).
     """
 
@@ -60,6 +62,7 @@ class Scene:
     instance_area: np.ndarray
     reflectivity: np.ndarray
     domain: str
+    color: np.ndarray | None = None
     meta: dict[str, Any] = field(default_factory=dict)
 
     _raycaster: Any = field(default=None, repr=False, compare=False)
@@ -117,11 +120,16 @@ class MeshBuilder:
         self._n = 0
         self._inst_label: list[int] = [IGNORE_LABEL]
         self._refl: list[float] = [0.0]
+        self._color: list[tuple[float, float, float]] = [(0.5, 0.5, 0.5)]
 
-    def new_instance(self, label: int, reflectivity: float = 0.5) -> int:
-        """Open a new instance of class ``label``; returns its id (>= 1)."""
+    def new_instance(self, label: int, reflectivity: float = 0.5,
+                     color: Any = (0.5, 0.5, 0.5)) -> int:
+        """Open a new instance of class ``label`` (``color``: RGB albedo in [0, 1]); returns its
+        id (>= 1)."""
         self._inst_label.append(int(label))
         self._refl.append(float(reflectivity))
+        c = np.clip(np.asarray(color, np.float64), 0.0, 1.0)
+        self._color.append((float(c[0]), float(c[1]), float(c[2])))
         if len(self._inst_label) > 65535:
             raise ConfigError("scene has more than 65535 instances")
         return len(self._inst_label) - 1
@@ -225,7 +233,8 @@ class MeshBuilder:
         return Scene(vertices=v, triangles=t, tri_label=np.concatenate(self._lab),
                      tri_instance=ins, instance_label=np.array(self._inst_label, np.uint16),
                      instance_area=area, reflectivity=np.array(self._refl, np.float32),
-                     domain=self.domain, meta=meta or {})
+                     domain=self.domain, color=np.array(self._color, np.float32),
+                     meta=meta or {})
 
 
 def _sphere(resolution: int) -> tuple[np.ndarray, np.ndarray]:

@@ -23,7 +23,7 @@ __all__ = ["Scan", "scan_lidar", "scan_depth", "R_BODY_OPTICAL", "lidar_directio
 # Body (x forward, y left, z up) <- optical (z forward, x right, y down).
 R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
-_ARRAYS = ("xyz", "intensity", "ring", "label", "instance", "pose")
+_ARRAYS = ("xyz", "intensity", "ring", "label", "instance", "pose", "rgb")
 
 
 @dataclass
@@ -43,6 +43,8 @@ class Scan:
         domain: "indoor" or "outdoor".
         height, width: organized size (depth camera), else None.
         frame_id: sensor frame name used in bags.
+        rgb: (N, 3) float32 colour in [0, 1] (depth camera with a colour image, 0 where no
+            return) or None.
     """
 
     xyz: np.ndarray
@@ -57,6 +59,7 @@ class Scan:
     height: int | None = None
     width: int | None = None
     frame_id: str = "sensor"
+    rgb: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.xyz)
@@ -104,7 +107,7 @@ class Scan:
         return cls(xyz=arrays["xyz"], intensity=arrays["intensity"], ring=arrays["ring"],
                    label=arrays["label"], instance=arrays["instance"], pose=arrays["pose"],
                    stamp=float(meta[0]), factors=factors, domain=domain,
-                   height=h or None, width=w or None, frame_id=frame_id)
+                   height=h or None, width=w or None, frame_id=frame_id, rgb=arrays["rgb"])
 
 
 def lidar_directions(cfg: LidarConfig, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
@@ -223,8 +226,26 @@ def scan_depth(scene: Scene, pose: np.ndarray, cfg: DepthCameraConfig, rng: np.r
             amp = amp / (1.0 + (np.where(valid, z, 0) / 3.0) ** 2)
         amp = np.clip(amp + cfg.intensity_noise * rng.normal(size=H * W), 0.0, 1.0)
         inten = np.where(valid, amp, 0.0).astype(np.float32)
+    rgb = _color_image(scene, instance, valid, hit["cos"], cfg, rng) if cfg.color else None
     scan = Scan(xyz=xyz, intensity=inten, ring=None, label=label, instance=instance,
                 pose=np.asarray(pose, np.float64), stamp=stamp,
                 factors={"range": rng_, "incidence": inc}, domain="indoor",
-                height=H, width=W, frame_id=cfg.frame_id)
+                height=H, width=W, frame_id=cfg.frame_id, rgb=rgb)
     return scan, foot
+
+
+def _color_image(scene: Scene, instance: np.ndarray, valid: np.ndarray, cos: np.ndarray,
+                 cfg: DepthCameraConfig, rng: np.random.Generator) -> np.ndarray:
+    """(N, 3) float32 colour: albedo x Lambert shading x exposure x white balance + noise.
+
+    Draws from a jumped copy of ``rng``: ``rng`` itself is not advanced, so the other arrays of
+    this and later scans are the same with or without colour.
+    """
+    crng = np.random.Generator(rng.bit_generator.jumped())
+    albedo = (scene.color if scene.color is not None
+              else np.full((scene.num_instances + 1, 3), 0.5, np.float32))
+    shade = (0.55 + 0.45 * np.clip(cos, 0.0, 1.0))[:, None]
+    exposure = crng.uniform(*cfg.exposure_range)
+    rgb = albedo[instance].astype(np.float64) * shade * exposure * np.asarray(cfg.color_gain)
+    rgb = np.clip(rgb + cfg.color_noise * crng.normal(size=rgb.shape), 0.0, 1.0)
+    return np.where(valid[:, None], rgb, 0.0).astype(np.float32)

@@ -81,6 +81,49 @@ def _free(scene: Scene, xy: np.ndarray, margin: float = 0.35) -> bool:
     return all(np.linalg.norm(xy - c) > r * 0.8 for c, r in scene.meta["footprints"])
 
 
+def _view_ok(scene: Scene, pose: np.ndarray, cfg: DepthCameraConfig,
+             min_fraction: float = 0.25) -> bool:
+    """True if at least ``min_fraction`` of a coarse 12 x 9 ray grid from ``pose`` returns
+    within the camera's depth range (False: the camera sits inside or against an object)."""
+    fx, fy, cx, cy = cfg.intrinsics()
+    u, v = np.meshgrid(np.linspace(0, cfg.width - 1, 12), np.linspace(0, cfg.height - 1, 9))
+    ray = np.stack([(u.ravel() - cx) / fx, (v.ravel() - cy) / fy, np.ones(u.size)], 1)
+    dirs = ray / np.linalg.norm(ray, axis=1, keepdims=True)
+    t = scene.cast(pose[:3, 3], dirs @ pose[:3, :3].T)["t"]
+    z = t * dirs[:, 2]
+    return float(np.mean((z >= cfg.min_depth) & (z <= cfg.max_depth))) >= min_fraction
+
+
+def _look_at(obj: dict, xy: np.ndarray, cfg: DepthCameraConfig,
+             rng: np.random.Generator) -> np.ndarray:
+    """A camera pose at ``xy`` looking at ``obj`` (height, aim and roll drawn from ``rng``)."""
+    z = rng.uniform(*cfg.height_range)
+    target = obj["centre"] + rng.normal(0, 0.25, 3)
+    delta = target - np.array([*xy, z])
+    yaw = float(np.arctan2(delta[1], delta[0]))
+    pitch = float(np.arctan2(delta[2], np.linalg.norm(delta[:2])))
+    lo, hi = np.radians(cfg.pitch_range_deg)
+    pitch = float(np.clip(pitch, lo, hi))
+    return camera_pose(np.array([*xy, z]), yaw, pitch, rng.normal(0, 0.03))
+
+
+def _redraw_view(scene: Scene, obj: dict, cfg: DepthCameraConfig,
+                 rng: np.random.Generator) -> np.ndarray | None:
+    """A pose from a free floor point that sees ``obj``'s surroundings, or None.
+
+    Draws from a jumped copy of ``rng`` (``rng`` is not advanced): the poses of every room
+    where the first pose already sees the room are unchanged."""
+    frng = np.random.Generator(rng.bit_generator.jumped())
+    w, d, _ = scene.meta["room"]
+    for _try in range(200):
+        xy = frng.uniform([0.0, 0.0], [w, d])
+        if _free(scene, xy):
+            pose = _look_at(obj, xy, cfg, frng)
+            if _view_ok(scene, pose, cfg):
+                return pose
+    return None
+
+
 def camera_poses(scene: Scene, n: int, cfg: DepthCameraConfig, rng: np.random.Generator,
                  ) -> list[np.ndarray]:
     """``n`` camera poses in free floor space, each looking at a random object of the room."""
@@ -100,14 +143,11 @@ def camera_poses(scene: Scene, n: int, cfg: DepthCameraConfig, rng: np.random.Ge
             xy = obj["centre"][:2] + dist * np.array([np.cos(ang), np.sin(ang)])
             if _free(scene, xy):
                 break
-        z = rng.uniform(*cfg.height_range)
-        target = obj["centre"] + rng.normal(0, 0.25, 3)
-        delta = target - np.array([*xy, z])
-        yaw = float(np.arctan2(delta[1], delta[0]))
-        pitch = float(np.arctan2(delta[2], np.linalg.norm(delta[:2])))
-        lo, hi = np.radians(cfg.pitch_range_deg)
-        pitch = float(np.clip(pitch, lo, hi))
-        poses.append(camera_pose(np.array([*xy, z]), yaw, pitch, rng.normal(0, 0.03)))
+        pose = _look_at(obj, xy, cfg, rng)
+        if not _view_ok(scene, pose, cfg):  # inside or against furniture (a crowded room)
+            redrawn = _redraw_view(scene, obj, cfg, rng)
+            pose = pose if redrawn is None else redrawn
+        poses.append(pose)
     return poses
 
 
