@@ -27,7 +27,7 @@ import torch
 from cue_core.config import from_dict
 from cue_core.data.classes import IGNORE_LABEL
 from cue_core.metrics import auroc
-from cue_core.sim import DatasetConfig, LidarConfig
+from cue_core.sim import DatasetConfig, LidarConfig, SceneConfig
 from cue_core.sim.dataset import SimDataset, ensure_dataset
 from cue_core.train import TrainConfig, Trainer, prepare_scan, region_noise_mask
 
@@ -52,11 +52,16 @@ def experiment_config(method: str, kind: str, steps: int, class_name: str,
 
 
 def dataset(root: Path, n_train: int, seed: int = 0) -> Path:
-    """A small simulated outdoor dataset (16 beams, 512 azimuth steps)."""
+    """A small simulated outdoor dataset (16 beams, 512 azimuth steps).
+
+    Pins the scenes the experiment was measured on (manifest format 2: ``distinct``
+    reflectivities of revision 1, ``small_objects`` 1); on the format-3 defaults the 40-step
+    test run gave AUROC 0.51 instead (README, "Label-noise experiment")."""
     lidar = LidarConfig(beams=16, azimuth_steps=512)
+    scene = SceneConfig(appearance="distinct", small_objects=1.0, distinct_revision=1)
     cfg = DatasetConfig(domain="outdoor", kind="scans", seed=seed, n_train=n_train, n_val=2,
                         n_test=0, n_shifted=0, scans_per_scene=2, lidar=lidar,
-                        shifted_lidar=lidar)
+                        shifted_lidar=lidar, scene=scene)
     ensure_dataset(cfg, root)
     return root
 

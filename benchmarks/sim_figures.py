@@ -1,5 +1,6 @@
-"""Figures and tables for docs/simulator.md: top-down renders coloured by label, class
-frequencies per split (from a dataset's manifest), and generation speed.
+"""Figures and tables for docs/simulator.md: top-down renders coloured by label, the depth
+camera's colour images beside their labels, class frequencies per split (from a dataset's
+manifest), and generation speed.
 
 Usage::
 
@@ -60,6 +61,39 @@ def render(root: Path, split: str, out: Path, title: str, n: int = 3) -> None:
     plt.close(fig)
 
 
+def colour_views(root: Path, split: str, out: Path, title: str, n: int = 4) -> bool:
+    """The colour image (top) and the label image (bottom) of ``n`` organized depth scans of
+    ``split``; False (nothing written) when the scans have no colour."""
+    ds = SimDataset(root, split)
+    first = ds[0]
+    if first.rgb is None or not first.organized:
+        return False
+    labels = label_set(ds.config.domain)
+    fig, axes = plt.subplots(2, n, figsize=(3.2 * n, 5.2))
+    for col, k in enumerate(np.linspace(0, len(ds) - 1, n).astype(int)):
+        scan = ds[int(k)]
+        h, w = scan.height, scan.width
+        rgb = scan.rgb.reshape(h, w, 3).copy()
+        rgb[~scan.valid().reshape(h, w)] = 1.0  # no depth return: no registered colour
+        lab = scan.label.reshape(h, w)
+        img = labels.colour_of(lab.ravel()).reshape(h, w, 3) / 255.0
+        img[lab == IGNORE_LABEL] = 0.6
+        img[~scan.valid().reshape(h, w)] = 1.0
+        axes[0, col].imshow(rgb)
+        axes[1, col].imshow(img)
+        axes[0, col].set_title(f"{split} #{k}", fontsize=9)
+        for ax in axes[:, col]:
+            ax.set_xticks([])
+            ax.set_yticks([])
+    axes[0, 0].set_ylabel("colour", fontsize=9)
+    axes[1, 0].set_ylabel("labels", fontsize=9)
+    fig.suptitle(f"{title}\n(white: no depth return; grey label: ignore)", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.92))
+    fig.savefig(out, dpi=80)
+    plt.close(fig)
+    return True
+
+
 def frequency_table(root: Path) -> str:
     """Markdown table: % of labelled points per class for each split."""
     manifest = json.loads((root / "manifest.json").read_text())
@@ -101,6 +135,9 @@ def main() -> None:
                f"{domain}: train scans, top-down, coloured by label (star: sensor)")
         render(root, "test_shifted", args.figures / f"sim_{domain}_shifted.png",
                f"{domain}: shifted test scans (unseen shapes, other sensor)")
+        for split, tag in (("train", ""), ("test_shifted", "_shifted")):
+            colour_views(root, split, args.figures / f"sim_{domain}_colour{tag}.png",
+                         f"{domain} {split}: the RGB-D camera's colour image and the labels")
         print(f"\n### {domain} class frequencies (% of labelled points)\n")
         print(frequency_table(root))
     if args.speed:

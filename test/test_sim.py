@@ -294,6 +294,19 @@ def test_appearance_changes_only_the_reflectivities(domain: str) -> None:
         from_dict(SceneConfig, {"appearance": "bright"})
 
 
+def test_distinct_revision_moves_only_its_classes() -> None:
+    rev = {r: make_scene("outdoor", 5, SceneConfig(distinct_revision=r)) for r in (1, 2)}
+    assert np.array_equal(rev[1].vertices, rev[2].vertices)
+    names = LABEL_SETS["outdoor"].names
+    moved = np.isin(rev[1].instance_label,
+                    [names.index(n) for n in ("other-ground", "fence", "bicyclist",
+                                              "motorcyclist")])
+    changed = rev[1].reflectivity != rev[2].reflectivity
+    assert changed.any() and not (changed & ~moved).any()
+    og = rev[2].instance_label == names.index("other-ground")
+    assert rev[2].reflectivity[og].min() > 0.65  # bright gravel, apart from concrete (0.45)
+
+
 def test_colour_image_changes_no_other_array() -> None:
     """The colour draws use their own stream: with or without it, every other array is the
     same (so data of manifest formats 1-2 regenerate exactly with ``color: false``)."""
@@ -382,6 +395,7 @@ def test_format_1_manifest_reads_as_ambiguous_and_is_reused(tmp_path) -> None:
     # what an earlier version wrote: format 1, no appearance / small_objects / colour fields
     del manifest["config"]["scene"]["appearance"]
     del manifest["config"]["scene"]["small_objects"]
+    del manifest["config"]["scene"]["distinct_revision"]
     for cam in ("camera", "shifted_camera"):
         del manifest["config"][cam]["color"]
     manifest["format"] = 1
@@ -389,6 +403,7 @@ def test_format_1_manifest_reads_as_ambiguous_and_is_reused(tmp_path) -> None:
     ds = SimDataset(out, "train")
     assert ds.config.scene.appearance == "ambiguous"
     assert ds.config.scene.small_objects == 1.0 and not ds.config.camera.color
+    assert ds.config.scene.distinct_revision == 1
     assert SceneConfig().small_objects == 2.0 and DepthCameraConfig().color  # defaults now
     mtime = (out / "train" / "000000.npz").stat().st_mtime_ns
     assert ensure_dataset(ds.config, out)["format"] == 1  # reused, nothing rewritten

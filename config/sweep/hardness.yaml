@@ -1,9 +1,11 @@
 # Simulator hardness (docs/simulator.md, "Hardness"): a plain softmax network (method se, the
-# small backbone, the benchmark's steps) on the benchmark's datasets drawn with per-class
-# reflectivities (`scene.appearance: distinct`) instead of the overlapping ones
-# (`ambiguous`, config/sweep/benchmark.yaml). Same seeds, so the same scenes and sensor poses:
-# only the intensity / IR channel differs.
-#   python -m cue_core.sweep run --config config/sweep/hardness.yaml
+# small backbone, the "10-minute" step counts) on datasets of the benchmark's sizes and seeds.
+# The `*_v3` rows use the simulator's defaults (manifest format 3: per-class reflectivities
+# `distinct` revision 2, `small_objects: 2`, the depth camera's colour image); the rows before
+# them pin what they were drawn with (format 2: revision 1, `small_objects: 1`, no colour) and
+# compare the `distinct` reflectivities with the benchmark's overlapping ones (`ambiguous`,
+# config/sweep/benchmark.yaml; same seeds, so the same scenes and poses).
+#   python -m cue_core.sweep run --config config/sweep/hardness.yaml [--only RUN ...]
 #   python -m cue_core.sweep table --config config/sweep/hardness.yaml
 out: runs/hardness
 threads: 1

@@ -36,9 +36,10 @@ _DISTINCT_REFL = {
 
 # RGB albedo palettes per class (the colour image of an RGB-D camera): one base colour per
 # instance, drawn from its class's palette, jittered. Each class has its own materials, and
-# neighbouring classes share some (white for beds, doors, desks, tables, appliances and
-# ceramics; wood for cabinets, tables, desks, doors, chairs; fabrics for sofas and curtains), so
-# colour narrows a point down to a few classes, not one. Walls are tinted paints, ceramics a
+# neighbouring classes share some (white for doors, desks, appliances and ceramics; wood for
+# cabinets, tables, desks, doors, chairs, bookshelves; grey and black for counters, chairs,
+# desks, refrigerators; fabrics for sofas, beds and curtains), so colour narrows a point down
+# to a few classes, not one. Walls are tinted paints, ceramics a
 # neutral white: they differ in hue, not in brightness (the exposure varies per image). Classes
 # not listed (props) draw any colour.
 _WHITE = (0.93, 0.93, 0.92)
@@ -46,23 +47,23 @@ _COLORS: dict[str, list[tuple[float, float, float]]] = {
     "wall": [(0.86, 0.80, 0.68), (0.76, 0.82, 0.88), (0.78, 0.86, 0.74), (0.88, 0.78, 0.78),
              (0.88, 0.86, 0.80)],
     "floor": [(0.62, 0.45, 0.28), (0.55, 0.55, 0.55), (0.30, 0.28, 0.32), (0.62, 0.38, 0.28)],
-    "cabinet": [(0.52, 0.35, 0.20), (0.22, 0.28, 0.42), (0.45, 0.55, 0.42), (0.65, 0.66, 0.68)],
-    "bed": [_WHITE, (0.90, 0.86, 0.76), (0.70, 0.78, 0.88)],
+    "cabinet": [(0.80, 0.62, 0.40), (0.22, 0.28, 0.42), (0.45, 0.55, 0.42), (0.65, 0.66, 0.68)],
+    "bed": [(0.90, 0.86, 0.76), (0.70, 0.78, 0.88), (0.62, 0.62, 0.66), (0.85, 0.70, 0.72)],
     "chair": [(0.15, 0.15, 0.16), (0.35, 0.22, 0.12), (0.60, 0.20, 0.20), (0.50, 0.50, 0.52)],
     "sofa": [(0.45, 0.45, 0.48), (0.25, 0.35, 0.55), (0.30, 0.45, 0.30), (0.40, 0.25, 0.15)],
-    "table": [(0.70, 0.52, 0.32), (0.45, 0.30, 0.18), _WHITE],
+    "table": [(0.70, 0.52, 0.32), (0.45, 0.30, 0.18), (0.82, 0.72, 0.56)],
     "door": [_WHITE, (0.55, 0.38, 0.22)],
     "window": [(0.55, 0.65, 0.75), (0.35, 0.42, 0.50)],
     "bookshelf": [(0.38, 0.25, 0.15), (0.18, 0.18, 0.18)],
     "picture": [(0.80, 0.30, 0.20), (0.20, 0.40, 0.70), (0.90, 0.80, 0.30), (0.30, 0.60, 0.40)],
-    "counter": [(0.22, 0.20, 0.20), (0.48, 0.48, 0.46), (0.85, 0.85, 0.83)],
+    "counter": [(0.22, 0.20, 0.20), (0.48, 0.48, 0.46), (0.32, 0.36, 0.42)],
     "desk": [_WHITE, (0.20, 0.20, 0.20), (0.75, 0.60, 0.42)],
     "curtain": [(0.65, 0.20, 0.20), (0.75, 0.60, 0.20), (0.20, 0.50, 0.50), (0.20, 0.25, 0.45),
-                (0.88, 0.84, 0.72)],
+                (0.55, 0.45, 0.60)],
     "refrigerator": [(0.72, 0.73, 0.75), _WHITE, (0.15, 0.15, 0.16)],
-    "shower curtain": [(0.55, 0.80, 0.85), (0.75, 0.65, 0.85), _WHITE],
+    "shower curtain": [(0.55, 0.80, 0.85), (0.75, 0.65, 0.85), (0.90, 0.88, 0.55)],
     "toilet": [_WHITE], "sink": [_WHITE, (0.72, 0.73, 0.75)], "bathtub": [_WHITE],
-    "otherfurniture": [(0.60, 0.60, 0.62), (0.80, 0.30, 0.20), (0.35, 0.22, 0.12)],
+    "otherfurniture": [(0.60, 0.60, 0.62), (0.80, 0.30, 0.20), (0.85, 0.65, 0.25)],
 }
 _COLOR_JITTER = 0.05  # std of each instance's colour around its palette entry
 
@@ -370,8 +371,9 @@ _WALL_ITEMS = [  # (kind, width range along the wall, weight)
     ("sofa", (1.5, 2.4), 0.8), ("toilet", (0.6, 0.8), 1.0), ("vanity", (0.6, 0.95), 0.8),
     ("bathtub", (1.5, 1.8), 0.6), ("otherfurniture", (0.5, 1.0), 1.2),
 ]
-#: Wall items of the classes with the fewest points (weight * ``SceneConfig.small_objects``).
-_SMALL_ITEMS = ("sofa", "toilet", "vanity", "bathtub", "otherfurniture")
+#: Wall items of the classes with the fewest points: weight * ``SceneConfig.small_objects`` **
+#: exponent (bathtubs, which carry the shower curtains and rarely fit a wall, the rarest).
+_SMALL_ITEMS = {"sofa": 1, "toilet": 1, "vanity": 1, "bathtub": 2, "otherfurniture": 1}
 
 
 def _wall_item(r: _Room, kind: str, o: np.ndarray, yaw: float, w: float) -> float:
@@ -539,7 +541,7 @@ def make_room(rng: np.random.Generator, cfg: SceneConfig) -> Scene:
         r.b.box(c, (r.u(0.3, 1.5), r.u(0.3, 0.6), h), inst, r.u(0, np.pi))
         r.footprints.append((c[:2], 0.8))
 
-    weights = np.array([it[2] * (cfg.small_objects if it[0] in _SMALL_ITEMS else 1.0)
+    weights = np.array([it[2] * cfg.small_objects ** _SMALL_ITEMS.get(it[0], 0)
                         for it in _WALL_ITEMS])
     density = cfg.furniture_density
     for a, b, yaw in walls:

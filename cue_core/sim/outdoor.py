@@ -46,8 +46,11 @@ _DISTINCT_REFL = {
     "motorcyclist": (0.55, 0.04),
 }
 # Revision 2 of the distinct table (``SceneConfig.distinct_revision``): the classes that stayed
-# at ~0 IoU moved apart from the neighbours they were taken for.
-_DISTINCT_REFL_2 = {**_DISTINCT_REFL, "other-ground": (0.58, 0.04), "fence": (0.28, 0.04)}
+# near 0 IoU moved apart from the neighbours they were taken for: light gravel and paved
+# islands (other-ground) bright against the concrete they lie in, dark (painted, wooden)
+# fences, riders in high-visibility (bicyclists) or dark leather (motorcyclists) clothing.
+_DISTINCT_REFL_2 = {**_DISTINCT_REFL, "other-ground": (0.80, 0.04), "fence": (0.28, 0.04),
+                    "bicyclist": (0.85, 0.04), "motorcyclist": (0.42, 0.04)}
 
 
 class _Street:
