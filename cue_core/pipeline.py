@@ -9,8 +9,8 @@ other point gets its voxel's output.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -20,9 +20,9 @@ from cue_core.checkpoint import Checkpoint, load_checkpoint
 from cue_core.config import check_range
 from cue_core.errors import ConfigError, DataError, PointCloudError
 from cue_core.inputs import point_features
-from cue_core.pointcloud import pack_rgb, unpack_rgb
 from cue_core.methods import InferenceState, MethodOutput, get_method, predict
 from cue_core.model.sparse import SparseTensor
+from cue_core.pointcloud import pack_rgb, unpack_rgb
 from cue_core.voxel import COORD_LIMIT, voxelize
 
 __all__ = [
@@ -197,7 +197,12 @@ class SegmentationPipeline:
         if n_valid < self.config.min_points or n_valid == 0:
             return SegmentationResult(label, uncertainty, confidence, valid & False, None, 0)
         inten = None if intensity is None else np.asarray(intensity)[valid]
-        colour = None if rgb is None else np.asarray(rgb).reshape(n, 3)[valid]
+        colour = None
+        if rgb is not None:
+            colour = np.asarray(rgb)
+            if colour.shape != (n, 3):
+                raise DataError(f"rgb must have shape ({n}, 3), got {colour.shape}")
+            colour = colour[valid]
         pts = np.ascontiguousarray(xyz[valid], dtype=np.float32)
         out, num_voxels = self.run_voxels(pts, inten, colour)
         label[valid] = out["label"].astype(np.uint16)

@@ -356,7 +356,7 @@ class Cloud:
     rgb: np.ndarray | None = None
 
     def features(self, model: ModelConfig) -> np.ndarray:
-        """The network input of this cloud for ``model`` (:func:`cue_core.inputs.point_features`)."""
+        """This cloud's network input for ``model`` (:func:`cue_core.inputs.point_features`)."""
         return point_features(model.input_fields(), len(self.xyz), self.intensity, self.rgb)
 
 

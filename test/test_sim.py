@@ -335,11 +335,15 @@ def test_small_objects_places_more_of_the_rarest_classes(domain: str) -> None:
     names = LABEL_SETS[domain].names
     ids = [names.index(n) for n in rare]
 
-    def instances(k: float) -> int:
-        scenes = [make_scene(domain, seed, SceneConfig(small_objects=k)) for seed in range(6)]
-        return sum(int(np.isin(sc.instance_label[1:], ids).sum()) for sc in scenes)
+    def share(k: float) -> float:
+        """Mean share of the labelled surface area that the rarest classes cover."""
+        scenes = [make_scene(domain, seed, SceneConfig(small_objects=k)) for seed in range(8)]
+        return float(np.mean([
+            sc.instance_area[1:][np.isin(sc.instance_label[1:], ids)].sum()
+            / sc.instance_area[1:][sc.instance_label[1:] != IGNORE_LABEL].sum()
+            for sc in scenes]))
 
-    assert instances(2.0) > 1.4 * instances(1.0)
+    assert share(2.0) > 1.5 * share(1.0)
     with pytest.raises(ConfigError, match="small_objects"):
         SceneConfig(small_objects=-1.0).validate()
 

@@ -14,7 +14,7 @@ import sys
 import time
 from collections.abc import Sequence
 
-from cue_core.sim.config import APPEARANCES
+from cue_core.sim.make_dataset import add_scene_options
 
 __all__ = ["main", "build_parser"]
 
@@ -47,17 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stamp of the first scan, seconds since the epoch (default: 1.7e9)")
     p.add_argument("--label-noise", type=float, default=0.0,
                    help="fraction of near-boundary labels flipped (default: 0)")
-    p.add_argument("--appearance", choices=APPEARANCES, default=APPEARANCES[0],
-                   help="per-class reflectivities (intensity): distinct = each class its "
-                        "material's range; ambiguous = overlapping, what the shipped models were "
-                        "trained on (default: distinct)")
-    p.add_argument("--small-objects", type=float, default=None,
-                   help="multiplies how often the classes with the fewest points are placed "
-                        "(two-wheelers, gravel, fences; sofas, toilets, bathtubs, ...); 1 = the "
-                        "counts the shipped models were trained on (default: 2)")
-    p.add_argument("--no-color", action="store_true",
-                   help="indoor: no colour image (no rgb field; default: the depth camera "
-                        "delivers a registered colour image)")
+    add_scene_options(p)
     return p
 
 
@@ -82,7 +72,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         sensor = (LidarConfig() if args.domain == "outdoor"
                   else DepthCameraConfig(color=not args.no_color))
         rate = args.rate or (10.0 if args.domain == "outdoor" else 15.0)
-        scene_cfg = SceneConfig(appearance=args.appearance)
+        scene_cfg = SceneConfig()
+        if args.appearance is not None:
+            scene_cfg = replace(scene_cfg, appearance=args.appearance)
         if args.small_objects is not None:
             scene_cfg = replace(scene_cfg, small_objects=args.small_objects)
         scene_cfg.validate()

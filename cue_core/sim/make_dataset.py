@@ -18,6 +18,21 @@ from cue_core.sim.config import APPEARANCES
 __all__ = ["main", "build_parser"]
 
 
+def add_scene_options(p: argparse.ArgumentParser) -> None:
+    """The scene and colour options shared with ``make_bag`` (each None / False = default)."""
+    p.add_argument("--appearance", choices=APPEARANCES, default=None,
+                   help="per-class reflectivities (LiDAR intensity / IR amplitude): distinct = "
+                        "each class its material's range; ambiguous = overlapping ranges, the "
+                        "benchmark's and the shipped models' data (default: distinct)")
+    p.add_argument("--small-objects", type=float, default=None,
+                   help="multiplies how often the classes with the fewest points are placed "
+                        "(two-wheelers, gravel, fences; sofas, toilets, bathtubs, ...); 1 = the "
+                        "benchmark's and the shipped models' counts (default: 2)")
+    p.add_argument("--no-color", action="store_true",
+                   help="indoor: no colour image (no rgb; default: the depth camera delivers a "
+                        "registered colour image)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (every option documented in ``--help``)."""
     p = argparse.ArgumentParser(
@@ -50,17 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--label-noise", type=float, default=None,
                    help="fraction of near-boundary labels flipped to the neighbouring class "
                         "(default: 0)")
-    p.add_argument("--appearance", choices=APPEARANCES, default=None,
-                   help="per-class reflectivities (LiDAR intensity / IR amplitude): distinct = "
-                        "each class its material's range; ambiguous = overlapping ranges, the "
-                        "benchmark's and the shipped models' data (default: distinct)")
-    p.add_argument("--small-objects", type=float, default=None,
-                   help="multiplies how often the classes with the fewest points are placed "
-                        "(two-wheelers, gravel, fences; sofas, toilets, bathtubs, ...); 1 = the "
-                        "benchmark's and the shipped models' counts (default: 2)")
-    p.add_argument("--no-color", action="store_true",
-                   help="indoor: no colour image (scans without rgb; default: the depth "
-                        "cameras deliver a registered colour image)")
+    add_scene_options(p)
     p.add_argument("--config", default=None,
                    help="YAML with DatasetConfig fields (sensors, scenes, factors); the options "
                         "above override it")
