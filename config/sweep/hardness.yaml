@@ -88,7 +88,7 @@ runs:
   - name: outdoor_v3_seg_se_10min
     config: config/train/outdoor_segmentation_se.yaml
     dataset: outdoor_v3
-    seeds: [0]
+    seeds: [0, 1]
     set: {optim.steps: 570, val_every: 100000}
     evaluate: [se]
   - name: indoor_v3_seg_se_10min
@@ -101,7 +101,7 @@ runs:
   - name: indoor_v3_rgb_seg_se_10min
     config: config/train/indoor_segmentation_se.yaml
     dataset: indoor_v3
-    seeds: [0]
+    seeds: [0, 1]
     set: {optim.steps: 2200, val_every: 100000, model.in_channels: 5,
           model.inputs: [intensity, rgb]}
     evaluate: [se]

@@ -144,13 +144,15 @@ class SceneConfig:
     # docs/results.md and the shipped models). Same geometry either way (the same random draws).
     appearance: Appearance = APPEARANCES[0]
     # multiplies how often the classes with the fewest points are placed (outdoor: bicycles,
-    # motorcycles, gravel patches, fenced gaps; indoor: sofas, toilets, vanities, bathtubs with
-    # shower curtains, other furniture), so a short run sees enough of them. 1.0 = the counts
-    # before manifest format 3 (the benchmark of docs/results.md and the shipped models).
+    # motorcycles, riders, gravel patches, fenced gaps; indoor: sofas, toilets, vanities, other
+    # furniture, and bathtubs with their shower curtains by its square), so a short run sees
+    # enough of them. 1.0 = the counts before manifest format 3, the same random draws (the
+    # benchmark of docs/results.md and the shipped models).
     small_objects: float = 2.0
     # revision of the "distinct" reflectivity table: 1 = before manifest format 3; 2 = outdoor
-    # gravel / paved islands (other-ground) bright and fences dark, apart from their
-    # neighbours (parking, sidewalk; buildings, vans). Ignored by "ambiguous".
+    # gravel / paved islands (other-ground) bright, fences dark, bicyclists bright and
+    # motorcyclists dark, apart from the neighbours they were taken for (sidewalk; buildings,
+    # vans; people). Ignored by "ambiguous".
     distinct_revision: int = 2
 
     def validate(self) -> None:

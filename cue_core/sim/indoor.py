@@ -39,9 +39,10 @@ _DISTINCT_REFL = {
 # neighbouring classes share some (white for doors, desks, appliances and ceramics; wood for
 # cabinets, tables, desks, doors, chairs, bookshelves; grey and black for counters, chairs,
 # desks, refrigerators; fabrics for sofas, beds and curtains), so colour narrows a point down
-# to a few classes, not one. Walls are tinted paints, ceramics a
-# neutral white: they differ in hue, not in brightness (the exposure varies per image). Classes
-# not listed (props) draw any colour.
+# to a few classes, not one. Walls are tinted paints, ceramics a neutral white: they differ in
+# hue, not in brightness (the exposure varies per image). Classes not listed (props) draw any
+# colour. The palettes were revised three times against the hardness check of
+# docs/simulator.md ("How the defaults were reached").
 _WHITE = (0.93, 0.93, 0.92)
 _COLORS: dict[str, list[tuple[float, float, float]]] = {
     "wall": [(0.86, 0.80, 0.68), (0.76, 0.82, 0.88), (0.78, 0.86, 0.74), (0.88, 0.78, 0.78),
