@@ -73,12 +73,13 @@ def colour_views(root: Path, split: str, out: Path, title: str, n: int = 4) -> b
     for col, k in enumerate(np.linspace(0, len(ds) - 1, n).astype(int)):
         scan = ds[int(k)]
         h, w = scan.height, scan.width
+        missing = ~scan.valid().reshape(h, w)
         rgb = scan.rgb.reshape(h, w, 3).copy()
-        rgb[~scan.valid().reshape(h, w)] = 1.0  # no depth return: no registered colour
+        rgb[missing] = 1.0  # no depth return: no registered colour
         lab = scan.label.reshape(h, w)
         img = labels.colour_of(lab.ravel()).reshape(h, w, 3) / 255.0
         img[lab == IGNORE_LABEL] = 0.6
-        img[~scan.valid().reshape(h, w)] = 1.0
+        img[missing] = 1.0
         axes[0, col].imshow(rgb)
         axes[1, col].imshow(img)
         axes[0, col].set_title(f"{split} #{k}", fontsize=9)

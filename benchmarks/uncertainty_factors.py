@@ -37,9 +37,11 @@ CONTINUOUS = ("range", "incidence", "density", "visible_fraction")
 def score(pipe: SegmentationPipeline, scans: list, max_points: int, seed: int) -> dict:
     """The row of one (checkpoint, method) on ``scans``."""
     us, errs, fac = [], [], {k: [] for k in (*CONTINUOUS, "boundary_dist", "confusable")}
+    fields = pipe.checkpoint.model.input_fields()
     for scan in scans:
-        inten = scan.intensity if pipe.checkpoint.model.in_channels >= 2 else None
-        res = pipe.run(np.asarray(scan.xyz), inten)
+        inten = scan.intensity if "intensity" in fields else None
+        rgb = getattr(scan, "rgb", None) if "rgb" in fields else None
+        res = pipe.run(np.asarray(scan.xyz), inten, rgb=rgb)
         lab = np.asarray(scan.label).astype(np.int64)
         keep = res.valid & (lab != 255)
         us.append(res.uncertainty[keep].astype(np.float64))

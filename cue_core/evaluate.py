@@ -115,8 +115,8 @@ def evaluate_segmentation(
                 "paper_ece_one_minus_maxprob": PaperECE()}
     us, cs, ns, oks, sid, cms, missed = [], [], [], [], [], [], []
     seconds = []
+    fields = pipeline.checkpoint.model.input_fields()
     for k, scan in enumerate(scans):
-        fields = pipeline.checkpoint.model.input_fields()
         inten = getattr(scan, "intensity", None) if "intensity" in fields else None
         rgb = getattr(scan, "rgb", None) if "rgb" in fields else None
         t0 = time.perf_counter()
@@ -208,19 +208,19 @@ def _segmentation_metrics(ev: SegmentationEvaluation, names: Sequence[str], n_bo
 
 def feature_outputs(
     net: Any, method: str, state: InferenceState, xyz: np.ndarray,
-    intensity: np.ndarray | None, voxel_size: float, in_channels: int,
+    intensity: np.ndarray | None, voxel_size: float, fields: Sequence[str],
     device: torch.device | str = "cpu",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-voxel features (V, D), raw uncertainty (V,) and voxel-mean xyz (V, 3) of one cloud.
 
-    Non-finite points are dropped before voxelising (as the pipeline does).
+    ``fields``: what the network reads (``ModelConfig.input_fields()``). Non-finite points are
+    dropped before voxelising (as the pipeline does).
     """
     xyz = np.asarray(xyz, np.float32)
     valid = np.isfinite(xyz).all(axis=1)
     pts = np.ascontiguousarray(xyz[valid])
     inten = None if intensity is None else np.asarray(intensity)[valid]
-    feats = torch.from_numpy(point_features(["intensity"] if in_channels >= 2 else [], len(pts),
-                                            inten))
+    feats = torch.from_numpy(point_features(fields, len(pts), inten))
     pts_t = torch.from_numpy(pts)
     vox = voxelize(pts_t, voxel_size, feats)
     x = SparseTensor(vox.coords.to(device), vox.feats.to(device))
@@ -270,10 +270,11 @@ def evaluate_features(
     reg = RegistrationECE(tau1=tau1, tau2=tau2)
     us, hs, ps = [], [], []
     cfg = checkpoint.model
+    fields = cfg.input_fields()
     for k, pair in enumerate(pairs):
         outs = [feature_outputs(checkpoint.net, method, state, s.xyz,
-                                s.intensity if cfg.in_channels >= 2 else None, cfg.voxel_size,
-                                cfg.in_channels, device)
+                                s.intensity if "intensity" in fields else None, cfg.voxel_size,
+                                fields, device)
                 for s in (pair.source, pair.target)]
         (fs, vs, xs), (ft, vt, xt) = outs
         r = reg.update(fs, ft, xs, xt, vs, vt, np.asarray(pair.T_target_source))

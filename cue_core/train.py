@@ -986,10 +986,8 @@ class Trainer:
         inference = replace(self.inference, aux_head=self.aux)
         return Checkpoint(net=self.net, model=self.cfg.model, method=self.name,
                           domain=self.domain, class_names=names, class_colors=colors,
-                          input_fields=self._input_fields(), inference=inference, meta={})
-
-    def _input_fields(self) -> list[str]:
-        return self.cfg.model.input_fields()
+                          input_fields=self.cfg.model.input_fields(), inference=inference,
+                          meta={})
 
     def _save_model(self, path: Path, step: int, extra: dict[str, Any] | None = None) -> Path:
         ck = self._checkpoint_obj()
@@ -1085,7 +1083,7 @@ class Trainer:
         m = self.cfg.model
         (fs, us, xs), (ft, ut, xt) = (
             feature_outputs(self.net, name, state, c.xyz, c.intensity, m.voxel_size,
-                            m.in_channels, self.device) for c in (pair.source, pair.target))
+                            m.input_fields(), self.device) for c in (pair.source, pair.target))
         matches = mutual_nearest_matches(fs, ft)
         hits = correspondence_hits(xs[matches[:, 0]], xt[matches[:, 1]], pair.pose)
         return hits, us[matches[:, 0]] + ut[matches[:, 1]]
